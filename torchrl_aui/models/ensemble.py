@@ -1,0 +1,207 @@
+"""Probabilistic ensemble (PETS "PE") as a tensordict module.
+
+All members' weights are stacked into ``[E, in, out]`` tensors and evaluated
+with one ``baddbmm`` per layer, so a forward over every member is a handful of
+batched matmuls, not a Python loop over members.
+"""
+from __future__ import annotations
+
+import math
+from typing import Callable, Sequence
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from tensordict.utils import NestedKey
+from torch import nn
+from torch.nn import functional as F
+
+__all__ = ["ProbabilisticEnsemble"]
+
+
+def _add_delta(obs, pred):
+    return obs + pred
+
+
+def _delta_target(obs, next_obs):
+    return next_obs - obs
+
+
+def _identity(obs):
+    return obs
+
+
+class ProbabilisticEnsemble(TensorDictModuleBase):
+    """An ensemble of Gaussian MLPs predicting the next observation.
+
+    Each member maps ``[obs_preproc(obs), action]`` (standardised with
+    statistics fitted on data, see :meth:`fit_normaliser`) to the mean and
+    log-variance of the training target ``targ_proc(obs, next_obs)`` (the
+    state delta by default). The log-variance is kept inside learned bounds
+    with softplus, as in PETS.
+
+    As a tensordict module it reads ``in_keys = [observation, action]`` with
+    shape ``[*B, O]``/``[*B, A]`` and writes, per member, the next
+    observation's mean and std under ``out_keys`` with shape ``[*B, E, O]``.
+    The planner uses the tensor method :meth:`predict` instead.
+
+    Args:
+        obs_dim: observation size ``O``.
+        action_dim: action size ``A``.
+        ensemble_size: number of members ``E``.
+        hidden: hidden width.
+        num_layers: number of hidden layers.
+        obs_preproc, obs_postproc, targ_proc: the task's processing
+            (:class:`~torchrl_aui.tasks.Task`); defaults predict deltas.
+        weight_decays: one L2 coefficient per linear layer (``num_layers + 1``).
+        device: where parameters live.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> model = ProbabilisticEnsemble(4, 1, ensemble_size=3, hidden=16, num_layers=2)
+        >>> td = TensorDict({"observation": torch.randn(7, 4), "action": torch.randn(7, 1)}, [7])
+        >>> model(td)["ensemble", "loc"].shape
+        torch.Size([7, 3, 4])
+        >>> loc, var = model.predict(torch.randn(3, 10, 4), torch.randn(3, 10, 1))
+        >>> loc.shape, bool((var > 0).all())
+        (torch.Size([3, 10, 4]), True)
+    """
+
+    def __init__(
+        self,
+        obs_dim: int,
+        action_dim: int,
+        *,
+        ensemble_size: int = 5,
+        hidden: int = 200,
+        num_layers: int = 4,
+        obs_preproc: Callable | None = None,
+        obs_postproc: Callable | None = None,
+        targ_proc: Callable | None = None,
+        weight_decays: Sequence[float] | None = None,
+        device: torch.device | str | None = None,
+        in_keys: Sequence[NestedKey] = ("observation", "action"),
+        out_keys: Sequence[NestedKey] = (("ensemble", "loc"), ("ensemble", "scale")),
+    ):
+        super().__init__()
+        if ensemble_size < 1 or hidden < 1 or num_layers < 1:
+            raise ValueError("ensemble_size, hidden and num_layers must be >= 1")
+        self.in_keys = list(in_keys)
+        self.out_keys = list(out_keys)
+        self.obs_dim = obs_dim
+        self.action_dim = action_dim
+        self.ensemble_size = ensemble_size
+        self.obs_preproc = obs_preproc or _identity
+        self.obs_postproc = obs_postproc or _add_delta
+        self.targ_proc = targ_proc or _delta_target
+        with torch.no_grad():
+            feat_dim = self.obs_preproc(torch.zeros(1, obs_dim)).shape[-1]
+            targ_dim = self.targ_proc(torch.zeros(1, obs_dim), torch.zeros(1, obs_dim)).shape[-1]
+        self.in_dim = feat_dim + action_dim
+        self.out_dim = targ_dim
+        sizes = [self.in_dim] + [hidden] * num_layers + [2 * targ_dim]
+        if weight_decays is None:
+            weight_decays = [0.0] * (len(sizes) - 1)
+        if len(weight_decays) != len(sizes) - 1:
+            raise ValueError(
+                f"weight_decays needs {len(sizes) - 1} values (one per linear layer), "
+                f"got {len(weight_decays)}"
+            )
+        self.weight_decays = [float(w) for w in weight_decays]
+        self.weights = nn.ParameterList()
+        self.biases = nn.ParameterList()
+        for fan_in, fan_out in zip(sizes[:-1], sizes[1:]):
+            self.weights.append(nn.Parameter(torch.empty(ensemble_size, fan_in, fan_out, device=device)))
+            self.biases.append(nn.Parameter(torch.zeros(ensemble_size, 1, fan_out, device=device)))
+        self.max_logvar = nn.Parameter(torch.full((targ_dim,), 0.5, device=device))
+        self.min_logvar = nn.Parameter(torch.full((targ_dim,), -10.0, device=device))
+        self.register_buffer("input_loc", torch.zeros(self.in_dim, device=device))
+        self.register_buffer("input_scale", torch.ones(self.in_dim, device=device))
+        self.reset_parameters()
+
+    def reset_parameters(self) -> None:
+        """Independent truncated-normal init per member (std ``1 / (2 sqrt(fan_in))``, as PETS)."""
+        with torch.no_grad():
+            for w, b in zip(self.weights, self.biases):
+                std = 1.0 / (2.0 * math.sqrt(w.shape[1]))
+                nn.init.trunc_normal_(w, std=std, a=-2 * std, b=2 * std)
+                b.zero_()
+
+    @property
+    def device(self) -> torch.device:
+        return self.max_logvar.device
+
+    # ------------------------------------------------------------------ tensors
+    def features(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """Un-normalised model input ``[obs_preproc(obs), action]``."""
+        return torch.cat([self.obs_preproc(obs), action], dim=-1)
+
+    @torch.no_grad()
+    def fit_normaliser(self, features: torch.Tensor) -> None:
+        """Fits the input standardisation on ``features`` of shape ``[N, in_dim]``."""
+        features = features.reshape(-1, self.in_dim).to(self.input_loc)
+        if not torch.isfinite(features).all():
+            raise ValueError("fit_normaliser: the data contains NaN or inf")
+        self.input_loc.copy_(features.mean(0))
+        scale = features.std(0, unbiased=False) if features.shape[0] > 1 else torch.ones_like(self.input_loc)
+        self.input_scale.copy_(torch.where(scale < 1e-12, torch.ones_like(scale), scale))
+
+    def raw(self, features: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Mean and bounded log-variance of the target for ``features [E, N, in_dim]``."""
+        if features.shape[0] != self.ensemble_size or features.shape[-1] != self.in_dim:
+            raise ValueError(
+                f"expected features of shape [{self.ensemble_size}, N, {self.in_dim}], "
+                f"got {tuple(features.shape)}"
+            )
+        h = (features - self.input_loc) / self.input_scale
+        last = len(self.weights) - 1
+        for i, (w, b) in enumerate(zip(self.weights, self.biases)):
+            h = torch.baddbmm(b, h, w)
+            if i < last:
+                h = F.silu(h)
+        mean, logvar = h.split(self.out_dim, dim=-1)
+        logvar = self.max_logvar - F.softplus(self.max_logvar - logvar)
+        logvar = self.min_logvar + F.softplus(logvar - self.min_logvar)
+        return mean, logvar
+
+    def predict(self, obs: torch.Tensor, action: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Next-observation mean and variance, member ``e`` evaluating row ``e``.
+
+        Args:
+            obs: ``[E, N, O]``.
+            action: ``[E, N, A]``.
+
+        Returns:
+            ``(loc, var)`` each ``[E, N, O]``.
+        """
+        mean, logvar = self.raw(self.features(obs, action))
+        return self.obs_postproc(obs, mean), logvar.exp()
+
+    def regularizer(self) -> torch.Tensor:
+        """PETS regulariser: per-layer L2 decay plus ``0.01 (sum max_logvar - sum min_logvar)``."""
+        reg = 0.01 * (self.max_logvar.sum() - self.min_logvar.sum())
+        for decay, w in zip(self.weight_decays, self.weights):
+            if decay:
+                reg = reg + decay * 0.5 * w.square().sum()
+        return reg
+
+    # -------------------------------------------------------------- tensordict
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        obs = tensordict.get(self.in_keys[0])
+        action = tensordict.get(self.in_keys[1])
+        if obs.shape[-1] != self.obs_dim or action.shape[-1] != self.action_dim:
+            raise ValueError(
+                f"expected observation [..., {self.obs_dim}] and action [..., {self.action_dim}], "
+                f"got {tuple(obs.shape)} and {tuple(action.shape)}"
+            )
+        batch = obs.shape[:-1]
+        E = self.ensemble_size
+        o = obs.reshape(1, -1, self.obs_dim).expand(E, -1, -1)
+        a = action.reshape(1, -1, self.action_dim).expand(E, -1, -1)
+        loc, var = self.predict(o, a)
+        loc = loc.transpose(0, 1).reshape(*batch, E, self.obs_dim)
+        scale = var.sqrt().transpose(0, 1).reshape(*batch, E, self.obs_dim)
+        tensordict.set(self.out_keys[0], loc)
+        tensordict.set(self.out_keys[1], scale)
+        return tensordict
