@@ -50,7 +50,7 @@ class Preset:
     epochs: int = 5
     batch_size: int = 32
     holdout_ratio: float = 0.1
-    iterations_online: int = 15
+    online_episodes: int = 15
 
     def __post_init__(self):
         if self.plan_horizon < 1:

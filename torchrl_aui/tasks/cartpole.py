@@ -76,13 +76,13 @@ CARTPOLE = register_task(
                 task_horizon=200, plan_horizon=25, population=100, elites=10,
                 iterations=3, particles=5, hidden=200, num_layers=3,
                 weight_decays=(1e-4, 2.5e-4, 2.5e-4, 5e-4), epochs=5,
-                iterations_online=15,
+                online_episodes=15,
             ),
             "paper": Preset(
                 task_horizon=200, plan_horizon=25, population=400, elites=40,
                 iterations=5, particles=20, hidden=500, num_layers=3,
                 weight_decays=(1e-4, 2.5e-4, 2.5e-4, 5e-4), epochs=5,
-                iterations_online=15,
+                online_episodes=15,
             ),
         },
     )

@@ -1,0 +1,130 @@
+"""Online trainer: it learns on a tiny task, checkpoints round-trip, resume repeats the run."""
+import math
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+from torchrl.envs import GymEnv
+
+from torchrl_aui.tasks import Preset, Task, register_task
+from torchrl_aui.training import CheckpointError, load_checkpoint, save_checkpoint, train
+
+TINY_ID = "torchrl_aui_test/Point1D-v0"
+
+
+class Point1D(gym.Env):
+    """x' = x + 0.2 a, reward -(x' - 1)^2, start near 0; 30 steps."""
+
+    observation_space = gym.spaces.Box(-np.inf, np.inf, (1,), np.float64)
+    action_space = gym.spaces.Box(-1.0, 1.0, (1,), np.float32)
+
+    def __init__(self, render_mode=None):
+        self.render_mode = render_mode
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self.x = self.np_random.normal(0.0, 0.1, size=1)
+        return self.x.copy(), {}
+
+    def step(self, action):
+        self.x = self.x + 0.2 * np.clip(action, -1, 1).astype(np.float64)
+        return self.x.copy(), float(-((self.x[0] - 1.0) ** 2)), False, False, {}
+
+
+if TINY_ID not in gym.registry:
+    gym.register(TINY_ID, entry_point=Point1D, max_episode_steps=30)
+
+TINY = register_task(
+    Task(
+        name="test_point1d",
+        make_base_env=lambda device="cpu", **kw: GymEnv(TINY_ID, device=device, **kw),
+        obs_dim=1,
+        action_dim=1,
+        reward_fn=lambda o, a, n: -(n[..., 0] - 1.0).square(),
+        action_low=-1.0,
+        action_high=1.0,
+        presets={"cpu": Preset(task_horizon=30, plan_horizon=8, population=30, elites=5, iterations=2,
+                               particles=2, ensemble_size=2, hidden=16, num_layers=2,
+                               weight_decays=(0.0, 0.0, 0.0), epochs=20, batch_size=16,
+                               online_episodes=2)},
+    ),
+    overwrite=True,
+)
+
+
+def run(tmp_path, name, **kw):
+    return train("test_point1d", "cpu", out_dir=tmp_path / name, progress=False, logger=None, **kw)
+
+
+def test_it_learns(tmp_path):
+    res = run(tmp_path, "learn", seed=0, episodes=4)
+    rewards = res.rewards
+    assert len(rewards) == 5
+    assert rewards[0] < -15  # random: the point stays near 0
+    assert max(rewards[1:]) > -5  # planned: it drives to x = 1 (optimum about -1.2)
+
+
+def test_metrics_and_checkpoint(tmp_path):
+    res = run(tmp_path, "ckpt", seed=1, episodes=1)
+    row = res.rows[-1]
+    assert row["replan_rate"] == 1.0 and row["steps"] == 30
+    assert row["plan_time"] > 0 and math.isfinite(row["holdout_nll"])
+    assert row["episode_time"] >= row["plan_time"]
+    ckpt = load_checkpoint(res.out_dir / "checkpoint.pt", task="test_point1d")
+    assert ckpt["iteration"] == 1
+    assert ckpt["buffer"]["batch_size"] == [60]
+    state = res.model.state_dict()
+    assert all(torch.equal(state[k], ckpt["model"][k]) for k in state)
+    assert (res.out_dir / "metrics.csv").read_text().count("\n") == 3
+
+
+def test_resume_repeats_uninterrupted_run(tmp_path):
+    full = run(tmp_path, "full", seed=2, episodes=2)
+    run(tmp_path, "part", seed=2, episodes=1)
+    resumed = run(tmp_path, "part", seed=2, episodes=2, resume=True)
+    assert resumed.rewards == full.rewards
+
+
+def test_bad_checkpoints(tmp_path):
+    with pytest.raises(CheckpointError, match="no checkpoint"):
+        load_checkpoint(tmp_path / "missing.pt")
+    bad = tmp_path / "corrupt.pt"
+    bad.write_bytes(b"not a checkpoint at all")
+    with pytest.raises(CheckpointError, match="corrupt"):
+        load_checkpoint(bad)
+    foreign = tmp_path / "foreign.pt"
+    torch.save({"weights": torch.zeros(3)}, foreign)
+    with pytest.raises(CheckpointError, match="not a torchrl_aui checkpoint"):
+        load_checkpoint(foreign)
+    evil = tmp_path / "evil.pt"
+    torch.save({"format": "torchrl_aui.checkpoint", "version": 1, "obj": Point1D}, evil)
+    with pytest.raises(CheckpointError, match="other than tensors"):
+        load_checkpoint(evil)
+    other = save_checkpoint(tmp_path / "other.pt", {"task": "pets_cartpole"})
+    with pytest.raises(CheckpointError, match="task 'pets_cartpole', not 'test_point1d'"):
+        load_checkpoint(other, task="test_point1d")
+
+
+def test_atomic_save_keeps_previous(tmp_path, monkeypatch):
+    path = save_checkpoint(tmp_path / "c.pt", {"task": "x", "value": torch.ones(2)})
+
+    def boom(*a, **k):
+        raise OSError("disk full")
+
+    monkeypatch.setattr(torch, "save", boom)
+    with pytest.raises(OSError):
+        save_checkpoint(path, {"task": "x", "value": torch.zeros(2)})
+    assert torch.equal(load_checkpoint(path)["value"], torch.ones(2))
+    assert list(tmp_path.iterdir()) == [path]
+
+
+def test_bad_arguments(tmp_path):
+    with pytest.raises(KeyError, match="known tasks"):
+        train("no_such_task", out_dir=tmp_path)
+    with pytest.raises(KeyError, match="known presets"):
+        train("test_point1d", "huge", out_dir=tmp_path)
+    with pytest.raises(ValueError, match="elites"):
+        train("test_point1d", "cpu", out_dir=tmp_path, elites=100)
+    with pytest.raises(ValueError, match="episodes"):
+        train("test_point1d", "cpu", out_dir=tmp_path, episodes=-1)

@@ -1,0 +1,335 @@
+"""Online PETS / AUI training (the paper's Algorithm 1 with ``trainModel``) on TorchRL parts.
+
+One :func:`train` function wires a TorchRL ``Collector`` (one episode per
+batch, the first one random), a ``ReplayBuffer`` over ``LazyTensorStorage``
+and TorchRL's ``Trainer``, whose hooks fit the ensemble for ``epochs``
+bootstrap epochs on the whole buffer after every episode.
+"""
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+import math
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from torchrl.collectors import Collector
+from torchrl.data import LazyTensorStorage, ReplayBuffer
+from torchrl.envs import InitTracker
+from torchrl.trainers import Trainer
+from torchrl.trainers.trainers import DefaultOptimizationStepper
+
+from .. import keys as K
+from ..factory import make_model, make_planner
+from ..models.train import BootstrapBatches, EnsembleNLLLoss, evaluate, split_holdout
+from ..planners.cem import CEMPlanner
+from ..tasks.base import Preset, Task, get_task, make_env
+from .checkpoint import CheckpointError, load_checkpoint, save_checkpoint, td_from_plain, td_to_plain
+
+__all__ = ["train", "RunResult", "METRICS"]
+
+TRANSITION_KEYS = ("observation", "action", ("next", "observation"), ("next", "reward"))
+
+METRICS = (
+    "iteration", "episode_reward", "steps", "replans", "replan_rate", "pred_error",
+    "plan_time", "gate_time", "env_time", "train_time", "log_time", "episode_time",
+    "iteration_time", "wall_time", "train_nll", "holdout_nll", "train_mse", "holdout_mse",
+    "plan_model_rows", "gate_model_rows", "nonfinite",
+)
+"""Columns of ``metrics.csv``: one row per collected episode (iteration 0 is the random one)."""
+
+
+@dataclass
+class RunResult:
+    """What :func:`train` returns: the per-episode metrics rows and the trained parts."""
+
+    rows: list[dict]
+    model: torch.nn.Module
+    planner: CEMPlanner
+    policy: TensorDictModuleBase
+    out_dir: Path
+
+    @property
+    def rewards(self) -> list[float]:
+        return [r["episode_reward"] for r in self.rows]
+
+
+class _ModelFit:
+    """Trainer hooks that fit the ensemble on the whole replay buffer every iteration."""
+
+    def __init__(self, model, buffer: ReplayBuffer, preset: Preset, seed: int):
+        self.model, self.buffer, self.preset, self.seed = model, buffer, preset, seed
+        self.iteration = 0
+        self.metrics: dict[str, float] = {}
+        self._epoch = None
+
+    def pre_optim_steps(self):
+        torch.manual_seed(_derive_seed(self.seed, self.iteration, 1))
+        data = self.buffer[: len(self.buffer)]
+        self.train_data, self.holdout = split_holdout(data, self.preset.holdout_ratio)
+        m = self.model
+        m.fit_normaliser(m.features(self.train_data["observation"], self.train_data["action"]))
+        self.batches = BootstrapBatches(self.train_data.shape[0], m.ensemble_size, self.preset.batch_size)
+
+    def pre_epoch(self, batch):
+        self._epoch = self.batches.epoch()
+        return batch
+
+    def process_optim_batch(self, batch):
+        idx = next(self._epoch)  # StopIteration ends the epoch
+        return self.train_data[idx]
+
+    def evaluate(self):
+        tr = evaluate(self.model, self.train_data)
+        ho = evaluate(self.model, self.holdout)
+        self.metrics = {"train_nll": tr["nll"], "train_mse": tr["mse"],
+                        "holdout_nll": ho["nll"], "holdout_mse": ho["mse"]}
+
+
+def _derive_seed(seed: int, iteration: int, stream: int) -> int:
+    return (seed * 1_000_003 + iteration * 7919 + stream) % (2**31 - 1)
+
+
+def _episode_counters(policy, planner) -> dict[str, float]:
+    out = {"plan_time": planner.counters["plan_time"], "plan_calls": planner.counters["plan_calls"],
+           "plan_model_rows": planner.counters["model_rows"], "nonfinite": planner.counters["nonfinite"],
+           "gate_time": 0.0, "gate_model_rows": 0}
+    gated = getattr(policy, "counters", None) if policy is not planner else None
+    if gated:
+        out["gate_time"] = gated.get("gate_time", 0.0)
+        out["gate_model_rows"] = gated.get("gate_model_rows", 0)
+    return out
+
+
+def _pred_error(batch: TensorDictBase) -> float:
+    """Mean ``||s_{t+1} - plan.obs.loc[step]||`` of the executed steps (NaN for the random episode)."""
+    loc = batch.get(K.PLAN_OBS_LOC, None)
+    step = batch.get(K.PLAN_STEP, None)
+    if loc is None or step is None:
+        return float("nan")
+    pred = loc.gather(-2, step.long().clamp_max(loc.shape[-2] - 1).unsqueeze(-1).expand(*step.shape[:-1], 1, loc.shape[-1]))
+    return float((batch["next", "observation"] - pred.squeeze(-2)).norm(dim=-1).mean())
+
+
+def _make_logger(kind: str | None, out_dir: Path, name: str):
+    if kind in (None, "none"):
+        return None
+    from torchrl.record.loggers import get_logger
+
+    kwargs = {"log_dir": str(out_dir)} if kind in ("csv", "tensorboard") else {}
+    if kind == "tensorboard":
+        kwargs = {"log_dir": str(out_dir / "tensorboard")}
+    return get_logger(kind, logger_name=str(out_dir) if kind == "csv" else "", experiment_name=name, **kwargs)
+
+
+def train(
+    task: Task | str = "pets_cartpole",
+    preset: Preset | str = "cpu",
+    *,
+    episodes: int | None = None,
+    seed: int = 0,
+    out_dir: str | Path | None = None,
+    resume: bool = False,
+    policy_factory: Callable[[CEMPlanner], TensorDictModuleBase] | None = None,
+    logger: str | None = "csv",
+    device: str | torch.device = "cpu",
+    progress: bool = True,
+    **preset_overrides,
+) -> RunResult:
+    """Trains PETS (or a gated planner) from scratch, one episode per iteration.
+
+    Iteration 0 collects one random episode; each later iteration first fits
+    the ensemble for ``preset.epochs`` epochs on the whole buffer, then
+    collects one episode with the planner. After every iteration a
+    checkpoint (model, normaliser, optimiser, buffer, metrics, iteration) is
+    written atomically to ``out_dir/checkpoint.pt``; ``resume=True`` continues
+    from it. Each episode's initial state and planning noise are seeded from
+    ``(seed, iteration)``, so a resumed run repeats the uninterrupted one.
+
+    Args:
+        task, preset: registry names or objects.
+        episodes: planner episodes after the random one (default
+            ``preset.online_episodes``).
+        seed: run seed.
+        out_dir: where ``metrics.csv``, the logger's files and the checkpoint go.
+        resume: continue from ``out_dir/checkpoint.pt``.
+        policy_factory: wraps the CEM planner into the acting policy (e.g.
+            a gated planner); default acts with the planner itself.
+        logger: a TorchRL logger kind (``"csv"``, ``"tensorboard"``,
+            ``"wandb"``, ``"mlflow"``) or ``None``.
+        device: device of model and planning.
+        progress: show a progress bar.
+        preset_overrides: fields of the preset to replace (``population=50``...).
+
+    Returns:
+        A :class:`RunResult` with one metrics row per episode.
+    """
+    task = get_task(task) if isinstance(task, str) else task
+    preset = task.preset(preset) if isinstance(preset, str) else preset
+    if preset_overrides:
+        preset = preset.replace(**preset_overrides)
+    episodes = preset.online_episodes if episodes is None else episodes
+    if episodes < 0:
+        raise ValueError(f"episodes must be >= 0, got {episodes}")
+    out_dir = Path(out_dir if out_dir is not None else f"runs/{task.name}/seed{seed}")
+    out_dir.mkdir(parents=True, exist_ok=True)
+    ckpt_path = out_dir / "checkpoint.pt"
+
+    torch.manual_seed(seed)
+    model = make_model(task, preset, device=device)
+    planner = make_planner(task, model, preset)
+    policy = policy_factory(planner) if policy_factory is not None else planner
+    optimizer = torch.optim.Adam(model.parameters(), lr=preset.lr)
+    buffer = ReplayBuffer(storage=LazyTensorStorage(preset.task_horizon * (episodes + 1)), batch_size=preset.batch_size)
+    rows: list[dict] = []
+    start_iteration = 0
+    if resume and ckpt_path.exists():
+        ckpt = load_checkpoint(ckpt_path, task=task.name)
+        if ckpt["preset"] != dataclasses.asdict(preset):
+            raise CheckpointError(f"{ckpt_path} was written with another preset: {ckpt['preset']}")
+        try:
+            model.load_state_dict(ckpt["model"])
+        except RuntimeError as err:
+            raise CheckpointError(f"{ckpt_path}: model does not match task {task.name!r}: {err}") from err
+        optimizer.load_state_dict(ckpt["optimizer"])
+        buffer.extend(td_from_plain(ckpt["buffer"]))
+        rows = list(ckpt["rows"])
+        start_iteration = ckpt["iteration"] + 1
+    elif (out_dir / "metrics.csv").exists():
+        (out_dir / "metrics.csv").unlink()
+    total_iterations = episodes + 1
+    if start_iteration >= total_iterations:
+        return RunResult(rows, model, planner, policy, out_dir)
+
+    env = make_env(task, device=device)
+    env.append_transform(InitTracker())
+    if hasattr(policy, "make_tensordict_primer"):
+        env.append_transform(policy.make_tensordict_primer())
+    remaining = total_iterations - start_iteration
+    random_first = start_iteration == 0
+    collector = Collector(
+        env, policy,
+        frames_per_batch=preset.task_horizon,
+        total_frames=preset.task_horizon * remaining,
+        init_random_frames=preset.task_horizon if random_first else 0,
+        reset_at_each_iter=True,
+    )
+    fit = _ModelFit(model, buffer, preset, seed)
+    fit.iteration = start_iteration
+    trainer = Trainer(
+        collector=collector,
+        total_frames=preset.task_horizon * remaining,
+        frame_skip=1,
+        optim_steps_per_batch=None,
+        loss_module=EnsembleNLLLoss(model),
+        optimizer=optimizer,
+        optimization_stepper=DefaultOptimizationStepper(),
+        num_epochs=preset.epochs,
+        logger=_make_logger(logger, out_dir, f"{task.name}_seed{seed}"),
+        clip_grad_norm=False,
+        progress_bar=progress,
+        log_interval=0,
+        auto_log_optim_steps=False,
+    )
+    trainer.collected_frames = 0
+    clock = {"mark": time.perf_counter(), "t0": time.perf_counter() - (rows[-1]["wall_time"] if rows else 0.0)}
+    state: dict = {}
+    last = _episode_counters(policy, planner)
+
+    def on_batch(batch):
+        now = time.perf_counter()
+        state["episode_time"] = now - clock["mark"]
+        state["batch_start"] = now
+        buffer.extend(batch.select(*TRANSITION_KEYS).reshape(-1))
+        state["reward"] = float(batch["next", "reward"].sum())
+        state["steps"] = batch.numel()
+        replan = batch.get(K.GATE_REPLAN, None)
+        is_random = fit.iteration == 0
+        if is_random:
+            state["replans"] = 0
+        elif replan is not None:
+            state["replans"] = int(replan.sum())
+        else:
+            state["replans"] = state["steps"]
+        state["pred_error"] = float("nan") if is_random else _pred_error(batch)
+        return batch
+
+    def on_post_steps():
+        now = time.perf_counter()
+        train_time = now - state["batch_start"]
+        fit.evaluate() if len(buffer) else None
+        c = _episode_counters(policy, planner)
+        diff = {k: c[k] - last[k] for k in c}
+        last.update(c)
+        t_log = time.perf_counter()
+        row = {
+            "iteration": fit.iteration,
+            "episode_reward": state["reward"],
+            "steps": state["steps"],
+            "replans": state["replans"],
+            "replan_rate": state["replans"] / state["steps"],
+            "pred_error": state["pred_error"],
+            "plan_time": diff["plan_time"],
+            "gate_time": diff["gate_time"],
+            "env_time": max(state["episode_time"] - diff["plan_time"] - diff["gate_time"], 0.0),
+            "train_time": train_time,
+            "episode_time": state["episode_time"],
+            "plan_model_rows": diff["plan_model_rows"],
+            "gate_model_rows": diff["gate_model_rows"],
+            "nonfinite": diff["nonfinite"],
+            **fit.metrics,
+        }
+        if trainer.logger is not None:
+            for k, v in row.items():
+                if isinstance(v, (int, float)) and math.isfinite(v):
+                    trainer.logger.log_scalar(k, v, step=fit.iteration)
+        row["log_time"] = time.perf_counter() - t_log
+        row["iteration_time"] = row["episode_time"] + row["train_time"] + row["log_time"]
+        row["wall_time"] = time.perf_counter() - clock["t0"]
+        rows.append({k: row.get(k, float("nan")) for k in METRICS})
+        _write_csv(out_dir / "metrics.csv", rows)
+        save_checkpoint(ckpt_path, {
+            "task": task.name, "preset": dataclasses.asdict(preset), "seed": seed,
+            "iteration": fit.iteration, "model": model.state_dict(), "optimizer": optimizer.state_dict(),
+            "buffer": td_to_plain(buffer[: len(buffer)]), "rows": rows,
+        })
+        pbar = getattr(trainer, "_pbar", None)
+        if pbar is not None:
+            pbar.set_postfix_str(f"it {fit.iteration} reward {row['episode_reward']:.1f} "
+                                 f"replan {row['replan_rate']:.0%} plan {row['plan_time']:.1f}s")
+        fit.iteration += 1
+        seed_episode()
+
+    def seed_episode():
+        collector.env.set_seed(_derive_seed(seed, fit.iteration, 0))
+        torch.manual_seed(_derive_seed(seed, fit.iteration, 2))
+        clock["mark"] = time.perf_counter()
+
+    trainer.register_op("setup", seed_episode)
+    trainer.register_op("batch_process", on_batch)
+    trainer.register_op("pre_optim_steps", fit.pre_optim_steps)
+    trainer.register_op("pre_epoch", fit.pre_epoch)
+    trainer.register_op("process_optim_batch", fit.process_optim_batch)
+    trainer.register_op("post_steps", on_post_steps)
+    (out_dir / "config.json").write_text(json.dumps(
+        {"task": task.name, "preset": dataclasses.asdict(preset), "seed": seed, "episodes": episodes}, indent=2))
+    try:
+        trainer.train()
+    finally:
+        collector.shutdown()
+    return RunResult(rows, model, planner, policy, out_dir)
+
+
+def _write_csv(path: Path, rows: list[dict]) -> None:
+    tmp = path.with_suffix(".csv.tmp")
+    with open(tmp, "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(METRICS))
+        w.writeheader()
+        w.writerows(rows)
+    tmp.replace(path)
