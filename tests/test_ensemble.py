@@ -104,20 +104,31 @@ def test_members_have_independent_initial_weights():
     assert loc.var(0).mean() > 0
 
 
-def test_logvar_stays_within_bounds_for_extreme_inputs():
+@pytest.mark.parametrize("scale", [1e-3, 1.0, 1e3, 1e6])
+@pytest.mark.parametrize("sign", [1.0, -1.0])
+def test_logvar_stays_within_bounds_for_extreme_inputs(scale, sign):
     model = _small()
+    low = torch.tensor([-10.0, -5.0, -3.0, -8.0])
+    high = torch.tensor([0.5, 0.0, -1.0, 0.2])
     with torch.no_grad():
-        model.max_logvar.copy_(torch.tensor([0.5, 0.0, -1.0, 0.2]))
-        model.min_logvar.copy_(torch.tensor([-10.0, -5.0, -3.0, -8.0]))
-        model.biases[-1][..., 4:] = 0.0
-    for scale in (1e-3, 1.0, 1e3, 1e6):
-        for sign in (1.0, -1.0):
-            with torch.no_grad():
-                model.biases[-1][..., 4:] = sign * scale
-            _, logvar = model.raw(torch.randn(3, 20, model.in_dim) * scale)
-            assert torch.isfinite(logvar).all()
-            assert (logvar <= model.max_logvar + 1e-5).all()
-            assert (logvar >= model.min_logvar - 1e-5).all()
+        model.max_logvar.copy_(high)
+        model.min_logvar.copy_(low)
+        model.biases[-1][..., 4:] = sign * scale
+    _, logvar = model.raw(torch.randn(3, 20, model.in_dim) * scale)
+    assert torch.isfinite(logvar).all()
+    assert (logvar >= low).all()
+    # PETS' two soft bounds: the outer softplus can lift a value at the upper
+    # bound by at most log(1 + exp(min - max)) (3e-5 for the default bounds)
+    assert (logvar <= high + torch.log1p(torch.exp(low - high)) + 1e-6).all()
+
+
+def test_logvar_saturates_at_the_bounds():
+    model = _small()
+    for sign, bound in ((1.0, model.max_logvar), (-1.0, model.min_logvar)):
+        with torch.no_grad():
+            model.biases[-1][..., 4:] = sign * 1e4
+        _, logvar = model.raw(torch.zeros(3, 2, model.in_dim))
+        torch.testing.assert_close(logvar, bound.detach().expand_as(logvar), atol=1e-4, rtol=0)
 
 
 def test_logvar_bounds_receive_gradients():
@@ -182,8 +193,9 @@ def test_regularizer_value_and_gradients():
 
 def test_regularizer_without_decay_is_the_logvar_term():
     model = _small()
+    # PETS' initial bounds
+    assert (model.max_logvar == 0.5).all() and (model.min_logvar == -10.0).all()
     torch.testing.assert_close(model.regularizer(), 0.01 * (model.max_logvar.sum() - model.min_logvar.sum()))
-    assert model.regularizer().item() == pytest.approx(0.01 * 4 * 10.5)
 
 
 def test_weight_decays_length_is_checked():
@@ -286,33 +298,70 @@ def test_bootstrap_batches_rejects_empty_data():
 
 
 # ------------------------------------------------------ TS-inf assignment
-def test_imagine_propagates_each_particle_with_one_member(deterministic_ensemble):
+class _MemberStamp(ProbabilisticEnsemble):
+    """Noise-free members: member ``e`` appends the digit ``e + 1`` to a state holding a decimal code.
+
+    Starting from 0, a particle's code spells the members that stepped it.
+    """
+
+    def __init__(self, ensemble_size):
+        super().__init__(1, 1, ensemble_size=ensemble_size, hidden=1, num_layers=1)
+
+    def predict(self, obs, action):
+        digit = torch.arange(1, self.ensemble_size + 1, dtype=obs.dtype, device=obs.device)
+        return obs * 10 + digit.view(-1, *[1] * (obs.dim() - 1)), torch.zeros_like(obs)
+
+
+def _constant_digit(code):
+    """The repeated digit of a code like 222, or 0 when its digits differ."""
+    digit = torch.fmod(code, 10)
+    length = torch.floor(torch.log10(code.clamp_min(1))) + 1
+    repdigit = digit * (torch.pow(10.0, length) - 1) / 9
+    return torch.where(code == repdigit, digit, torch.zeros_like(digit))
+
+
+def test_imagine_keeps_every_particle_on_one_member():
+    E, P, N, K, H = 3, 6, 2, 3, 4
+    base = P * H + 1
+
+    def reward_fn(obs, action, next_obs):
+        digit = _constant_digit(next_obs[..., 0])
+        return torch.where(digit > 0, torch.pow(float(base), digit - 1), torch.zeros_like(digit))
+
+    result = imagine(_MemberStamp(E), reward_fn, torch.zeros(N, 1), torch.rand(N, K, H, 1), P)
+    # the digit-d coefficient (in base P * H + 1) counts the steps that particles spent with
+    # member d - 1 having never left it: m particles per member, all H steps
+    expected = sum((P // E) * H * base**e for e in range(E)) / P
+    torch.testing.assert_close(result.returns, torch.full((N, K), float(expected)))
+
+
+def test_model_env_particle_p_is_stepped_by_member_p_mod_e(batch_shape):
+    E, P, H = 3, 6, 4
+    env = EnsembleModelEnv(_MemberStamp(E), _reward, -torch.ones(1), torch.ones(1), particles=P)
+    td = env.reset(TensorDict({"observation": torch.zeros(*batch_shape, 1)}, batch_shape))
+    for _ in range(H):
+        td["action"] = torch.zeros(*batch_shape, 1)
+        _, td = env.step_and_maybe_reset(td)
+    codes = td["observation"][..., 0]
+    expected = torch.tensor([float(str(p % E + 1) * H) for p in range(P)]).expand(*batch_shape, P)
+    torch.testing.assert_close(codes, expected)
+
+
+def test_imagine_matches_each_members_own_rollout(deterministic_ensemble):
     model = deterministic_ensemble(obs_dim=3, action_dim=2, ensemble_size=3)
     E, P, N, K, H = 3, 6, 2, 2, 4
-    m = P // E
     obs = torch.randn(N, 3)
     actions = torch.rand(N, K, H, 2) * 2 - 1
-    captured = []
-
-    def reward_fn(o, a, nxt):
-        captured.append(nxt.clone())
-        return _reward(o, a, nxt)
-
-    result = imagine(model, reward_fn, obs, actions, P)
+    result = imagine(model, _reward, obs, actions, P)
     ref = _member_rollout(model, obs.repeat_interleave(K, 0), actions.reshape(N * K, H, 2))
-    ref = ref.view(H, E, N, K, 1, 3)
     # members must be distinguishable for the test to mean anything
     for e in range(E):
         for f in range(e + 1, E):
             assert (ref[:, e] - ref[:, f]).abs().max() > 0.05
-    assert len(captured) == H
-    for t in range(H):
-        # imagine's state row e holds member e's m particles of every (start, candidate)
-        got = captured[t].view(E, N, K, m, 3)
-        torch.testing.assert_close(got, ref[t].expand_as(got), atol=1e-5, rtol=1e-5)
-    prev = torch.cat([obs.repeat_interleave(K, 0).view(1, 1, N, K, 1, 3).expand(1, E, N, K, 1, 3), ref[:-1]])
-    returns = _reward(prev, actions.permute(2, 0, 1, 3).view(H, 1, N, K, 1, 2), ref).sum(0).mean(dim=(0, 3))
-    torch.testing.assert_close(result.returns, returns, atol=1e-5, rtol=1e-5)
+    prev = torch.cat([obs.repeat_interleave(K, 0).expand(1, E, N * K, 3), ref[:-1]])
+    step_actions = actions.reshape(N * K, H, 2).permute(1, 0, 2).unsqueeze(1)
+    per_member = _reward(prev, step_actions, ref).sum(0).view(E, N, K)
+    torch.testing.assert_close(result.returns, per_member.mean(0), atol=1e-5, rtol=1e-5)
 
 
 def test_imagine_stats_separate_members_from_noise(deterministic_ensemble):
@@ -327,7 +376,7 @@ def test_imagine_stats_separate_members_from_noise(deterministic_ensemble):
     assert im.obs_epistemic.max() > 1e-3
 
 
-def test_model_env_particle_p_uses_member_p_mod_e(deterministic_ensemble, batch_shape):
+def test_model_env_matches_member_rollouts_and_imagine(deterministic_ensemble, batch_shape):
     model = deterministic_ensemble(obs_dim=3, action_dim=2, ensemble_size=3)
     E, P, H = 3, 6, 3
     env = EnsembleModelEnv(model, _reward, -torch.ones(2), torch.ones(2), particles=P)
@@ -361,9 +410,9 @@ def test_raw_rejects_wrong_feature_shapes():
 
 def test_predict_rejects_wrong_shapes():
     model = _small()
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match="expected features of shape"):
         model.predict(torch.randn(3, 5, 5), torch.randn(3, 5, 2))
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match="expected features of shape"):
         model.predict(torch.randn(2, 5, 4), torch.randn(2, 5, 2))
 
 
