@@ -1,0 +1,324 @@
+"""GatedPlanner: partial replanning, rollouts, collectors, counters, calibration."""
+from __future__ import annotations
+
+import pytest
+import torch
+from tensordict import TensorDict
+from torchrl.collectors import Collector
+from torchrl.data import Bounded, Composite, Unbounded
+from torchrl.envs import EnvBase, InitTracker, SerialEnv, TransformedEnv
+
+from torchrl_aui import keys as K
+from torchrl_aui import make_env
+from torchrl_aui.factory import make_planner
+from torchrl_aui.gated import GATE_STEPS, GatedPlanner
+from torchrl_aui.gates import CB, FSA, FUT, NSkip, ReplanGate, calibrate_threshold
+from torchrl_aui.models import ProbabilisticEnsemble
+from torchrl_aui.planners import CEMPlanner, EnsembleModelEnv
+from torchrl_aui.tasks import get_task
+
+torch.set_num_threads(1)
+
+O, A, H = 2, 1, 5
+
+
+class ToyEnv(EnvBase):
+    """Batched 2-D env: ``next = obs + noise[b] * N(0, I)``; row ``b`` ends every ``lengths[b]`` steps."""
+
+    def __init__(self, noise=(0.0, 10.0), lengths=(7, 11)):
+        super().__init__(batch_size=torch.Size([len(noise)]))
+        B = len(noise)
+        self.noise = torch.tensor(noise).unsqueeze(-1)
+        self.lengths = torch.tensor(lengths).unsqueeze(-1)
+        self.observation_spec = Composite(
+            observation=Unbounded((B, O)), t=Unbounded((B, 1), dtype=torch.int64), shape=(B,)
+        )
+        self.action_spec = Bounded(-1.0, 1.0, shape=(B, A))
+        self.reward_spec = Unbounded((B, 1))
+
+    def _reset(self, td):
+        B = self.batch_size[0]
+        done = torch.zeros(B, 1, dtype=torch.bool)
+        return TensorDict({"observation": torch.zeros(B, O), "t": torch.zeros(B, 1, dtype=torch.int64),
+                           "done": done, "terminated": done.clone()}, self.batch_size)
+
+    def _step(self, td):
+        obs = td["observation"] + self.noise * torch.randn_like(td["observation"])
+        t = td["t"] + 1
+        done = (t % self.lengths) == 0
+        return TensorDict({"observation": obs, "t": t, "reward": -obs.square().sum(-1, keepdim=True),
+                           "done": done, "terminated": done.clone()}, self.batch_size)
+
+    def _set_seed(self, seed):
+        torch.manual_seed(seed)
+
+
+def still_model():
+    """Predicts ``next = obs`` with variance ~exp(-30)."""
+    model = ProbabilisticEnsemble(O, A, ensemble_size=1, hidden=8, num_layers=1)
+    with torch.no_grad():
+        for w in model.weights:
+            w.zero_()
+        for b in model.biases:
+            b.zero_()
+        model.max_logvar.fill_(-30.0)
+        model.min_logvar.fill_(-40.0)
+    return model
+
+
+def tiny_planner(model=None, horizon=H, particles=2):
+    model = model if model is not None else ProbabilisticEnsemble(O, A, ensemble_size=2, hidden=8, num_layers=1)
+    env = EnsembleModelEnv(model, lambda o, a, n: -n.square().sum(-1), -torch.ones(A), torch.ones(A),
+                           particles=particles)
+    return CEMPlanner(env, planning_horizon=horizon, population=8, elites=2, iterations=1)
+
+
+def replans(td):
+    return td[K.GATE_REPLAN].squeeze(-1)
+
+
+# ------------------------------------------------------------------ N-Skip
+@pytest.mark.parametrize("n", [0, 1, 3, 7])
+def test_nskip_replans_every_n_plus_one_steps(n):
+    gp = GatedPlanner(tiny_planner(), NSkip(n))
+    env = gp.prepare_env(ToyEnv(noise=(0.1, 0.1), lengths=(1000, 1000)))
+    td = env.rollout(17, gp)
+    period = min(n + 1, H)
+    t = torch.arange(17)
+    want = (t % period == 0).expand(2, 17)
+    assert torch.equal(replans(td), want)
+    assert torch.equal(td[K.PLAN_STEP].squeeze(-1), (t % period).expand(2, 17))
+    assert gp.counters["replans"] == int(want.sum()) and gp.counters["plan_calls"] == int(want[0].sum())
+
+
+def test_nskip0_matches_plain_planner():
+    planner = tiny_planner()
+    plain_env = TransformedEnv(ToyEnv(noise=(0.3, 0.3), lengths=(6, 1000)), InitTracker())
+    plain_env.append_transform(planner.make_tensordict_primer())
+    torch.manual_seed(0)
+    plain = plain_env.rollout(12, planner, break_when_any_done=False)
+    gp = GatedPlanner(planner, NSkip(0))
+    env = gp.prepare_env(ToyEnv(noise=(0.3, 0.3), lengths=(6, 1000)))
+    torch.manual_seed(0)
+    gated = env.rollout(12, gp, break_when_any_done=False)
+    assert torch.equal(plain["action"], gated["action"])
+    assert torch.equal(plain[K.PLAN_ACTION], gated[K.PLAN_ACTION])
+    assert replans(gated).all()
+
+
+# -------------------------------------------------------------- collectors
+def test_collector_rows_replan_independently():
+    torch.manual_seed(0)
+    gate = FSA(0.9).calibrate(torch.linspace(0.0, 0.1, 50))
+    gp = GatedPlanner(tiny_planner(still_model()), gate)
+    env = gp.prepare_env(ToyEnv())
+    collector = Collector(env, gp, frames_per_batch=40, total_frames=40)
+    gp.reset_counters()
+    batch = next(iter(collector))
+    collector.shutdown()
+    r, init, step = replans(batch), batch[K.IS_INIT].squeeze(-1), batch[K.PLAN_STEP].squeeze(-1)
+    since = batch[GATE_STEPS].squeeze(-1)
+    assert r[1].all()
+    assert torch.equal(init[0].nonzero().squeeze(-1), torch.tensor([0, 7, 14]))
+    assert torch.equal(init[1].nonzero().squeeze(-1), torch.tensor([0, 11]))
+    assert torch.equal(r[0], init[0] | (since[0] == H))
+    assert torch.equal(step[0, :7], torch.tensor([0, 1, 2, 3, 4, 0, 1]))
+    assert torch.isnan(batch[K.GATE_SCORE].squeeze(-1)[init]).all()
+    assert gp.counters["steps"] == 40 and gp.counters["replans"] == int(r.sum())
+    assert gp.counters["forced"] == int((init | (since == H)).sum())
+    assert gp.counters["plan_rows"] == int(r.sum())
+    assert gp.counters["plan_calls"] == int(r.any(0).sum())
+
+
+def test_trusted_rows_keep_their_plan():
+    gate = FSA(0.9).calibrate(torch.linspace(0.0, 0.1, 50))
+    gp = GatedPlanner(tiny_planner(still_model()), gate)
+    td = gp.prepare_env(ToyEnv(lengths=(1000, 1000))).rollout(4, gp)
+    plan = td[K.PLAN_ACTION]
+    assert torch.equal(plan[0, 1:4], plan[0, :1].expand(3, H, A))
+    assert torch.equal(td["action"][0, :4], plan[0, 0, :4])
+    assert not torch.equal(plan[1, 1], plan[1, 0])
+
+
+def test_serial_cartpole_collector_with_fut():
+    planner = make_planner("pets_cartpole", make_model_small(), population=8, elites=2,
+                           iterations=1, particles=2, plan_horizon=4)
+    gp = GatedPlanner(planner, FUT(50.0, 2))
+    env = gp.prepare_env(SerialEnv(2, lambda: make_env("pets_cartpole")))
+    collector = Collector(env, gp, frames_per_batch=16, total_frames=16)
+    gp.reset_counters()
+    batch = next(iter(collector))
+    collector.shutdown()
+    assert batch.batch_size == (2, 8)
+    assert replans(batch)[:, 0].all()
+    assert batch[K.PLAN_OBS_SCALE].shape == (2, 8, 4, 4)
+    assert gp.counters["steps"] == 16 and gp.counters["gate_model_rows"] > 0
+    assert gp.counters["plan_model_rows"] > 0
+
+
+def make_model_small():
+    task = get_task("pets_cartpole")
+    return ProbabilisticEnsemble(task.obs_dim, task.action_dim, ensemble_size=2, hidden=8, num_layers=1,
+                                 obs_preproc=task.obs_preproc)
+
+
+# --------------------------------------------------------------- behaviour
+def test_rollout_without_init_tracker_replans_first():
+    gp = GatedPlanner(tiny_planner(), NSkip(2))
+    env = TransformedEnv(ToyEnv(lengths=(1000, 1000)), gp.make_tensordict_primer())
+    td = env.rollout(4, gp)
+    assert replans(td)[:, 0].all() and not replans(td)[:, 1:3].any()
+
+
+def test_gate_state_is_primed_and_reset_on_replan():
+    class Count(ReplanGate):
+        def primer_specs(self):
+            return {("gate", "count"): Unbounded(shape=(1,))}
+
+        def trust(self, td, step):
+            count = td.get(("gate", "count")) + 1
+            td.set(("gate", "count"), count)
+            return count.squeeze(-1) < 3, count.squeeze(-1)
+
+    gp = GatedPlanner(tiny_planner(), Count())
+    env = gp.prepare_env(ToyEnv(lengths=(1000, 1000)))
+    assert ("gate", "count") in env.reset().keys(True)
+    td = env.rollout(8, gp)
+    assert td["gate", "count"][0].squeeze(-1).tolist() == [0, 1, 2, 0, 1, 2, 0, 1]
+    assert replans(td)[0].tolist() == [True, False, False, True, False, False, True, False]
+
+
+def test_renamed_keys_end_to_end():
+    gp = GatedPlanner(tiny_planner(), CB(1.0))
+    gp.set_keys(plan_action=("mine", "a"), plan_step=("mine", "i"), obs_loc=("mine", "mu"),
+                obs_scale=("mine", "sd"), replan=("g", "r"), score=("g", "s"), steps=("g", "n"))
+    td = gp.prepare_env(ToyEnv()).rollout(3, gp)
+    for key in [("mine", "a"), ("mine", "i"), ("g", "r"), ("g", "s"), ("g", "n")]:
+        assert key in td.keys(True)
+    assert K.PLAN_ACTION not in td.keys(True)
+
+
+def test_batch_shapes():
+    gp = GatedPlanner(tiny_planner(), NSkip(1))
+    for batch in [(), (1,), (2, 3)]:
+        td = TensorDict({"observation": torch.zeros(*batch, O)}, list(batch))
+        for _ in range(3):
+            td = gp(td)
+        assert td["action"].shape == (*batch, A)
+        assert td[K.GATE_REPLAN].shape == (*batch, 1) and td[GATE_STEPS].shape == (*batch, 1)
+
+
+class ParityGate(ReplanGate):
+    """Trusts rows whose first observation coordinate is positive."""
+
+    required = ("observation",)
+
+    def trust(self, td, step):
+        x = td.get("observation")[:, 0]
+        return x > 0, x
+
+
+def test_partial_replan_with_2d_batch():
+    planner = tiny_planner()
+    gp = GatedPlanner(planner, ParityGate())
+    obs = torch.tensor([[1.0, -1.0, 2.0], [-3.0, 4.0, -5.0]]).unsqueeze(-1).expand(2, 3, O).contiguous()
+    td = gp(TensorDict({"observation": obs}, [2, 3]))
+    first = td.clone()
+    gp.reset_counters()
+    td = gp(td)
+    keep = obs[..., 0] > 0
+    assert torch.equal(td[K.GATE_REPLAN].squeeze(-1), ~keep)
+    assert torch.equal(td[K.PLAN_STEP].squeeze(-1), keep.long())
+    for key in (K.PLAN_ACTION, K.PLAN_OBS_LOC, K.PLAN_REWARD_SCALE):
+        assert torch.equal(td[key][keep], first[key][keep])
+        assert not torch.equal(td[key][~keep], first[key][~keep])
+    assert torch.equal(td["action"][keep], first[K.PLAN_ACTION][keep][:, 1])
+    assert torch.equal(td["action"][~keep], td[K.PLAN_ACTION][~keep][:, 0])
+    assert gp.counters["plan_rows"] == 3 and gp.counters["plan_calls"] == 1
+
+
+def test_planner_sees_the_stored_step_when_replanning():
+    seen = []
+
+    class Spy(CEMPlanner):
+        def _initial_mean(self, td, n):
+            seen.append(td.get(self.keys["plan_step"]).squeeze(-1).tolist())
+            return super()._initial_mean(td, n)
+
+    model = ProbabilisticEnsemble(O, A, ensemble_size=2, hidden=8, num_layers=1)
+    env = EnsembleModelEnv(model, lambda o, a, n: -n.square().sum(-1), -torch.ones(A), torch.ones(A),
+                           particles=2)
+    gp = GatedPlanner(Spy(env, planning_horizon=H, population=8, elites=2, iterations=1), NSkip(2))
+    gp.prepare_env(ToyEnv(lengths=(1000, 1000))).rollout(7, gp)
+    assert seen == [[H - 1, H - 1], [2, 2], [2, 2]]
+
+
+def test_gate_bound_to_another_planner():
+    with pytest.raises(ValueError, match="bound to another planner"):
+        GatedPlanner(tiny_planner(), FUT(1.0, 2, planner=tiny_planner()))
+
+
+def test_counters_split_plan_and_gate():
+    planner = tiny_planner()
+    gp = GatedPlanner(planner, FUT(1e9, 2))
+    td = TensorDict({"observation": torch.zeros(3, O)}, [3])
+    planner.reset_counters()
+    for _ in range(3):
+        td = gp(td)
+    c = gp.counters
+    assert c["plan_calls"] == 1 and c["plan_rows"] == 3
+    assert c["plan_model_rows"] == planner.counters["model_rows"]
+    assert c["gate_model_rows"] == 2 * 3 * planner.particles * 2
+    assert c["time"] >= c["plan_time"] > 0 and gp.replan_rate == pytest.approx(1 / 3)
+    gp.reset_counters()
+    assert gp.counters["steps"] == 0
+
+
+# --------------------------------------------------------------- bad input
+def test_mismatched_keys():
+    gate = CB(1.0).set_keys(observation="obs")
+    with pytest.raises(ValueError, match="key mismatch for 'observation'"):
+        GatedPlanner(tiny_planner(), gate)
+    gp = GatedPlanner(tiny_planner(), CB(1.0))
+    with pytest.raises(KeyError, match="unknown key name"):
+        gp.set_keys(plan="x")
+
+
+def test_planner_without_distributions():
+    planner = tiny_planner()
+    planner.out_keys = [k for k in planner.out_keys if k != K.PLAN_OBS_SCALE]
+    with pytest.raises(ValueError, match="does not write it"):
+        GatedPlanner(planner, FUT(1.0, 2))
+    with pytest.raises(TypeError, match="CEMPlanner-like"):
+        GatedPlanner(object(), NSkip(1))
+    with pytest.raises(TypeError, match="ReplanGate"):
+        GatedPlanner(tiny_planner(), lambda td: td)
+
+
+# ------------------------------------------------------------- calibration
+def test_calibrate_nskip_to_a_rate():
+    result = calibrate_threshold(ToyEnv(noise=(0.1, 0.1), lengths=(1000, 1000)), tiny_planner(horizon=8),
+                                 lambda n: NSkip(int(n)), 0.25, initial=0, steps=24, iterations=6, tol=0.0)
+    assert result.threshold == 3 and result.rate == pytest.approx(0.25)
+    assert result.history[0] == (0, 1.0)
+
+
+def test_calibrate_cb_to_a_rate():
+    torch.manual_seed(0)
+    env = ToyEnv(noise=(0.05, 0.05), lengths=(1000, 1000))
+    model = still_model()
+    with torch.no_grad():
+        model.max_logvar.fill_(2 * torch.log(torch.tensor(0.05)).item())
+        model.min_logvar.fill_(-20.0)
+        model.biases[-1][..., O:] = 10.0
+    result = calibrate_threshold(env, tiny_planner(model, horizon=10), CB, 0.5, initial=1.0, steps=60,
+                                 iterations=5, tol=0.1)
+    assert abs(result.rate - 0.5) <= 0.1
+    assert result.threshold == next(t for t, r in result.history if r == result.rate)
+
+
+def test_calibrate_bad_input():
+    with pytest.raises(ValueError, match="target_rate"):
+        calibrate_threshold(ToyEnv(), tiny_planner(), CB, 0.0, initial=1.0)
+    with pytest.raises(TypeError, match="ReplanGate"):
+        calibrate_threshold(ToyEnv(), tiny_planner(), lambda c: None, 0.5, initial=1.0)

@@ -1,0 +1,28 @@
+"""Replanning gates: when may the agent keep acting upon its imagined plan?
+
+One gate per file; all share :class:`ReplanGate`'s rules and key contract.
+See ``docs/gates.md`` for the semantics and how to add a gate.
+"""
+from .base import DEFAULT_GATE_KEYS, GateDecision, ReplanGate
+from .bicho import BICHO
+from .calibrate import CalibrationResult, calibrate_threshold
+from .cb import CB
+from .fsa import FSA
+from .fut import FUT
+from .n_skip import NSkip
+from .projection import ProjectionGate, gaussian_kl
+
+__all__ = [
+    "DEFAULT_GATE_KEYS",
+    "GateDecision",
+    "ReplanGate",
+    "NSkip",
+    "FSA",
+    "CB",
+    "FUT",
+    "BICHO",
+    "ProjectionGate",
+    "gaussian_kl",
+    "CalibrationResult",
+    "calibrate_threshold",
+]

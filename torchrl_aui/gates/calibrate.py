@@ -1,0 +1,173 @@
+"""Pick a gate's threshold for a target replanning rate from scores seen on rollouts."""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Callable
+
+import torch
+from tensordict import TensorDictBase
+from torchrl.envs import EnvBase
+
+from .base import ReplanGate
+
+__all__ = ["CalibrationResult", "calibrate_threshold", "threshold_for_rate"]
+
+
+@dataclass
+class CalibrationResult:
+    """Outcome of :func:`calibrate_threshold`.
+
+    Attributes:
+        threshold: the chosen value of the gate's hyper-parameter (``c``,
+            ``beta`` or ``n``): the tried value whose rate came closest.
+        rate: the replanning rate it achieved on its calibration rollouts.
+        target: the rate asked for.
+        history: ``(threshold, rate)`` for every run, in order.
+    """
+
+    threshold: float
+    rate: float
+    target: float
+    history: list[tuple[float, float]] = field(default_factory=list)
+
+
+def threshold_for_rate(scores: torch.Tensor, forced: int, steps: int, target: float,
+                       strict: bool) -> float:
+    """Score threshold that would have replanned ``target * steps`` of ``steps`` steps.
+
+    ``forced`` steps replan whatever the threshold; the others replan when
+    their finite-or-inf ``scores`` exceed it (reach it, if ``strict``). Assumes
+    the scores would not move with the threshold, which
+    :func:`calibrate_threshold` corrects by iterating.
+
+    Examples:
+        >>> import torch
+        >>> threshold_for_rate(torch.tensor([1.0, 2.0, 3.0, 4.0]), forced=1, steps=5, target=0.6,
+        ...                    strict=False)
+        2.0
+    """
+    scores = scores[~torch.isnan(scores)].sort().values
+    m = scores.numel()
+    want = round(target * steps) - forced
+    if m == 0:
+        return float("nan")
+    if want <= 0:
+        top = float(scores[-1])
+        return math.nextafter(top, math.inf) if strict and math.isfinite(top) else top
+    if want >= m:
+        low = float(scores[0])
+        return math.nextafter(low, -math.inf) if not strict else low
+    value = float(scores[m - want - 1])
+    return math.nextafter(value, math.inf) if strict else value
+
+
+def _run(env: EnvBase, policy, steps: int, episodes: int, gate: ReplanGate) -> TensorDictBase:
+    keys = gate.keys
+    out = []
+    for _ in range(episodes):
+        td = env.rollout(steps, policy=policy, break_when_any_done=True)
+        out.append(td.select(keys["replan"], keys["score"]).reshape(-1))
+    return torch.cat(out)
+
+
+@torch.no_grad()
+def calibrate_threshold(
+    env: EnvBase,
+    planner,
+    gate_factory: Callable[[float], ReplanGate],
+    target_rate: float,
+    *,
+    initial: float,
+    steps: int = 200,
+    episodes: int = 1,
+    iterations: int = 5,
+    tol: float = 0.02,
+) -> CalibrationResult:
+    """Finds the threshold of ``gate_factory(threshold)`` that replans ``target_rate`` of the steps.
+
+    Each iteration runs ``episodes`` rollouts of at most ``steps`` steps with
+    a :class:`~torchrl_aui.gated.GatedPlanner` of ``planner`` and the current
+    gate, records the gate's scores and forced replans, and picks the score
+    threshold that would have given the target rate on those scores
+    (:func:`threshold_for_rate`), converted to the gate's hyper-parameter by
+    :meth:`~torchrl_aui.gates.ReplanGate.threshold_from_score`. Since
+    skipping more lets scores grow (plans age), it reruns with the new value
+    until the achieved rate is within ``tol`` of the target or ``iterations``
+    runs are spent; once a value too strict and one too loose are known, a
+    proposal outside them is replaced by their midpoint. The best run is
+    returned. Rates count every step, so the forced replans after resets and
+    used-up plans bound what can be reached (at least ``1 / H``).
+
+    Args:
+        env: the env to calibrate on (it gets an ``InitTracker`` and the
+            primer appended in place when it is a ``TransformedEnv``).
+        planner: the :class:`~torchrl_aui.planners.CEMPlanner`.
+        gate_factory: builds a gate from a threshold value, e.g.
+            ``lambda c: CB(c)`` or ``lambda c: FSA(c).calibrate(errors)``.
+        target_rate: the wanted fraction of steps that replan, in ``(0, 1]``.
+        initial: the threshold of the first run.
+        steps: maximum steps per rollout.
+        episodes: rollouts per iteration.
+        iterations: maximum number of runs.
+        tol: accepted distance between achieved and target rate.
+
+    Returns:
+        A :class:`CalibrationResult`.
+
+    Examples:
+        >>> import torch
+        >>> from torchrl_aui import make_env
+        >>> from torchrl_aui.factory import make_planner
+        >>> from torchrl_aui.gates import NSkip
+        >>> from torchrl_aui.models import ProbabilisticEnsemble
+        >>> model = ProbabilisticEnsemble(4, 1, ensemble_size=1, hidden=8, num_layers=1)
+        >>> planner = make_planner("pets_cartpole", model, population=8, elites=2, iterations=1,
+        ...                        particles=1, plan_horizon=5)
+        >>> result = calibrate_threshold(make_env("pets_cartpole", seed=0), planner,
+        ...                              lambda n: NSkip(int(n)), 0.5, initial=0, steps=8, tol=0.0)
+        >>> result.threshold, result.rate, result.history
+        (1, 0.5, [(0, 1.0), (1, 0.5)])
+    """
+    from ..gated import GatedPlanner
+
+    if not 0.0 < target_rate <= 1.0:
+        raise ValueError(f"target_rate must be in (0, 1], got {target_rate}")
+    if steps < 1 or episodes < 1 or iterations < 1:
+        raise ValueError("steps, episodes and iterations must be >= 1")
+    gate = gate_factory(initial)
+    if not isinstance(gate, ReplanGate):
+        raise TypeError(f"gate_factory must return a ReplanGate, got {type(gate).__name__}")
+    policy = GatedPlanner(planner, gate)
+    env = policy.prepare_env(env)
+    threshold = initial
+    history: list[tuple[float, float]] = []
+    strict_side, loose_side = -math.inf, math.inf
+    for it in range(iterations):
+        if it:
+            gate = gate_factory(threshold)
+            policy = GatedPlanner(planner, gate)
+        data = _run(env, policy, steps, episodes, gate)
+        replan = data.get(gate.keys["replan"]).reshape(-1)
+        score = data.get(gate.keys["score"]).reshape(-1).float()
+        total = replan.numel()
+        rate = float(replan.float().mean())
+        history.append((threshold, rate))
+        if abs(rate - target_rate) <= tol:
+            break
+        if rate > target_rate:
+            strict_side = max(strict_side, threshold)
+        else:
+            loose_side = min(loose_side, threshold)
+        forced = int((replan & torch.isnan(score)).sum())
+        value = threshold_for_rate(score, forced, total, target_rate, gate.strict)
+        if math.isnan(value):
+            break
+        proposal = gate.threshold_from_score(value)
+        if not strict_side < proposal < loose_side and math.isfinite(strict_side) and math.isfinite(loose_side):
+            proposal = type(proposal)((strict_side + loose_side) / 2)
+        if any(proposal == t for t, _ in history):
+            break
+        threshold = proposal
+    best_threshold, best_rate = min(history, key=lambda h: abs(h[1] - target_rate))
+    return CalibrationResult(best_threshold, best_rate, target_rate, history)
