@@ -1,4 +1,4 @@
 from .checkpoint import CheckpointError, load_checkpoint, save_checkpoint
-from .online import METRICS, RunResult, train
+from .online import METRICS, RunResult, load_pretrained, train
 
-__all__ = ["train", "RunResult", "METRICS", "CheckpointError", "load_checkpoint", "save_checkpoint"]
+__all__ = ["train", "load_pretrained", "RunResult", "METRICS", "CheckpointError", "load_checkpoint", "save_checkpoint"]

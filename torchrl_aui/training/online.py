@@ -32,7 +32,7 @@ from ..planners.cem import CEMPlanner
 from ..tasks.base import Preset, Task, get_task, make_env
 from .checkpoint import CheckpointError, load_checkpoint, save_checkpoint, td_from_plain, td_to_plain
 
-__all__ = ["train", "RunResult", "METRICS"]
+__all__ = ["train", "load_pretrained", "RunResult", "METRICS"]
 
 TRANSITION_KEYS = ("observation", "action", ("next", "observation"), ("next", "reward"))
 
@@ -324,6 +324,22 @@ def train(
     finally:
         collector.shutdown()
     return RunResult(rows, model, planner, policy, out_dir)
+
+
+def load_pretrained(path: str | Path, *, device="cpu"):
+    """``(task, preset, model, buffer)`` from a checkpoint written by :func:`train`.
+
+    The model is in eval mode; the buffer is the flat transition tensordict.
+    """
+    ckpt = load_checkpoint(path)
+    task = get_task(ckpt["task"])
+    preset = Preset(**{**ckpt["preset"], "weight_decays": tuple(ckpt["preset"]["weight_decays"])})
+    model = make_model(task, preset, device=device)
+    try:
+        model.load_state_dict(ckpt["model"])
+    except RuntimeError as err:
+        raise CheckpointError(f"{path}: model does not match task {task.name!r}: {err}") from err
+    return task, preset, model.eval(), td_from_plain(ckpt["buffer"])
 
 
 def _write_csv(path: Path, rows: list[dict]) -> None:
