@@ -128,3 +128,33 @@ def test_bad_arguments(tmp_path):
         train("test_point1d", "cpu", out_dir=tmp_path, elites=100)
     with pytest.raises(ValueError, match="episodes"):
         train("test_point1d", "cpu", out_dir=tmp_path, episodes=-1)
+
+
+@pytest.mark.parametrize("gate", ["nskip:n=2", "fsa:c=0.9", "bicho:beta=0.5,lookahead=3", "fut:beta=0.5,lookahead=1"])
+def test_online_run_with_gate(tmp_path, gate):
+    res = run(tmp_path, gate.split(":")[0], seed=4, episodes=2, gate=gate)
+    planned = res.rows[1:]
+    assert all(r["steps"] == 30 for r in planned)
+    assert all(1 <= r["replans"] <= 30 for r in planned)
+    assert all(r["plan_calls"] == r["replans"] for r in planned)  # one env: one call per replan
+    if gate.startswith("nskip"):
+        assert [r["replans"] for r in planned] == [10, 10]
+    if gate.startswith(("fut", "bicho")):
+        assert all(r["gate_model_rows"] > 0 for r in planned)
+    if gate.startswith("fsa"):
+        assert res.policy.gate.errors.numel() == 90  # recalibrated on all 3 episodes' transitions
+
+
+def test_accounting_adds_up(tmp_path):
+    res = run(tmp_path, "acct", seed=5, episodes=2, gate="bicho:beta=0.5,lookahead=3")
+    for prev, row in zip(res.rows, res.rows[1:]):
+        parts = ("plan_time", "gate_time", "env_time", "other_time", "train_time", "log_time")
+        wall = row["wall_time"] - prev["wall_time"]  # an independent clock
+        assert sum(row[k] for k in parts) == pytest.approx(wall, rel=0.05)
+        # plan, gate and env are timed directly; the collector's own overhead is the small rest
+        assert 0 <= row["other_time"] < 0.5 * row["episode_time"]
+
+
+def test_unknown_gate_lists_known(tmp_path):
+    with pytest.raises(KeyError, match="known gates"):
+        run(tmp_path, "bad", gate="nope:beta=1")

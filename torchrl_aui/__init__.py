@@ -1,11 +1,14 @@
 """torchrl_aui: Acting upon Imagination (gated replanning) for PETS on TorchRL."""
-from . import keys
+from . import gates, keys
+from .gated import GatedPlanner
 from .models import ProbabilisticEnsemble
 from .planners import CEMPlanner, EnsembleModelEnv, imagine
 from .tasks import Preset, Task, get_task, list_tasks, make_env, register_task
 
 __all__ = [
     "keys",
+    "gates",
+    "GatedPlanner",
     "ProbabilisticEnsemble",
     "CEMPlanner",
     "EnsembleModelEnv",

@@ -10,11 +10,12 @@ from tensordict.utils import NestedKey
 from torchrl.envs import EnvBase, TransformedEnv
 from torchrl.envs.transforms import Compose, InitTracker, TensorDictPrimer
 
+from . import keys as K
 from .gates.base import ReplanGate
 
 __all__ = ["GatedPlanner", "GATE_STEPS"]
 
-GATE_STEPS: NestedKey = ("gate", "steps_since_replan")
+GATE_STEPS: NestedKey = K.GATE_STEPS
 """Default key of the per-step run-length diagnostic written by :class:`GatedPlanner`."""
 
 _SHARED = ("observation", "is_init", "plan_action", "plan_step", "obs_loc", "obs_scale",

@@ -19,9 +19,10 @@ key                                       shape           meaning
 ``("plan", "obs", "aleatoric")``          ``[*B, H, O]``  within-member std
 ``("plan", "reward", "loc")``             ``[*B, H, 1]``  imagined reward mean, per plan step
 ``("plan", "reward", "scale")``           ``[*B, H, 1]``  its std over particles
-``("plan", "step")``                      ``[*B, 1]``     plan steps executed since the last replan
+``("plan", "step")``                      ``[*B, 1]``     index in the plan of the action executed now
 ``("gate", "replan")``                    ``[*B, 1]``     this step called the planner
 ``("gate", "score")``                     ``[*B, 1]``     the gate's statistic (NaN when not computed)
+``("gate", "steps_since_replan")``        ``[*B, 1]``     actions of the previous plan executed before now
 ========================================  ==============  ===========================================
 
 Entry ``k`` of a plan describes the transition caused by ``plan.action[k]``:
@@ -43,3 +44,4 @@ PLAN_STEP = ("plan", "step")
 
 GATE_REPLAN = ("gate", "replan")
 GATE_SCORE = ("gate", "score")
+GATE_STEPS = ("gate", "steps_since_replan")

@@ -11,6 +11,7 @@ from .fsa import FSA
 from .fut import FUT
 from .n_skip import NSkip
 from .projection import ProjectionGate, gaussian_kl
+from .registry import GATES, gate_label, make_gate, parse_gate_spec, register_gate
 
 __all__ = [
     "DEFAULT_GATE_KEYS",
@@ -25,4 +26,9 @@ __all__ = [
     "gaussian_kl",
     "CalibrationResult",
     "calibrate_threshold",
+    "GATES",
+    "make_gate",
+    "parse_gate_spec",
+    "gate_label",
+    "register_gate",
 ]

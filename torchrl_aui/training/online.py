@@ -14,22 +14,22 @@ import math
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable
-
 import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torchrl.collectors import Collector
 from torchrl.data import LazyTensorStorage, ReplayBuffer
-from torchrl.envs import InitTracker
 from torchrl.trainers import Trainer
 from torchrl.trainers.trainers import DefaultOptimizationStepper
 
 from .. import keys as K
 from ..factory import make_model, make_planner
+from ..gated import GatedPlanner
+from ..gates import FSA, ReplanGate, make_gate
 from ..models.train import BootstrapBatches, EnsembleNLLLoss, evaluate, split_holdout
 from ..planners.cem import CEMPlanner
 from ..tasks.base import Preset, Task, get_task, make_env
+from .accounting import StepTimer
 from .checkpoint import CheckpointError, load_checkpoint, save_checkpoint, td_from_plain, td_to_plain
 
 __all__ = ["train", "load_pretrained", "RunResult", "METRICS"]
@@ -38,11 +38,18 @@ TRANSITION_KEYS = ("observation", "action", ("next", "observation"), ("next", "r
 
 METRICS = (
     "iteration", "episode_reward", "steps", "replans", "replan_rate", "pred_error",
-    "plan_time", "gate_time", "env_time", "train_time", "log_time", "episode_time",
+    "plan_time", "gate_time", "env_time", "other_time", "train_time", "log_time", "episode_time",
     "iteration_time", "wall_time", "train_nll", "holdout_nll", "train_mse", "holdout_mse",
-    "plan_model_rows", "gate_model_rows", "nonfinite",
+    "plan_calls", "plan_model_rows", "gate_model_rows", "nonfinite",
 )
-"""Columns of ``metrics.csv``: one row per collected episode (iteration 0 is the random one)."""
+"""Columns of ``metrics.csv``: one row per collected episode (iteration 0 is the random one).
+
+Times in seconds: ``plan_time`` (CEM), ``gate_time`` (the gate's decision,
+including FUT/BICHO re-projections), ``env_time`` (inside ``env.step``),
+``other_time`` (the rest of collection: collector bookkeeping, resets),
+``train_time`` (model fitting and evaluation), ``log_time`` (loggers, CSV,
+checkpoint). ``episode_time`` = plan + gate + env + other is the collection
+time; ``iteration_time`` = episode + train + log."""
 
 
 @dataclass
@@ -86,6 +93,8 @@ class _ModelFit:
         return self.train_data[idx]
 
     def evaluate(self):
+        if not len(self.buffer):
+            return
         tr = evaluate(self.model, self.train_data)
         ho = evaluate(self.model, self.holdout)
         self.metrics = {"train_nll": tr["nll"], "train_mse": tr["mse"],
@@ -96,15 +105,11 @@ def _derive_seed(seed: int, iteration: int, stream: int) -> int:
     return (seed * 1_000_003 + iteration * 7919 + stream) % (2**31 - 1)
 
 
-def _episode_counters(policy, planner) -> dict[str, float]:
-    out = {"plan_time": planner.counters["plan_time"], "plan_calls": planner.counters["plan_calls"],
-           "plan_model_rows": planner.counters["model_rows"], "nonfinite": planner.counters["nonfinite"],
-           "gate_time": 0.0, "gate_model_rows": 0}
-    gated = getattr(policy, "counters", None) if policy is not planner else None
-    if gated:
-        out["gate_time"] = gated.get("gate_time", 0.0)
-        out["gate_model_rows"] = gated.get("gate_model_rows", 0)
-    return out
+def _episode_counters(policy: GatedPlanner, planner: CEMPlanner) -> dict[str, float]:
+    c = policy.counters
+    return {"plan_time": c["plan_time"], "gate_time": c["gate_time"], "plan_calls": c["plan_calls"],
+            "plan_model_rows": c["plan_model_rows"], "gate_model_rows": c["gate_model_rows"],
+            "replans": c["replans"], "nonfinite": planner.counters["nonfinite"]}
 
 
 def _pred_error(batch: TensorDictBase) -> float:
@@ -136,7 +141,8 @@ def train(
     seed: int = 0,
     out_dir: str | Path | None = None,
     resume: bool = False,
-    policy_factory: Callable[[CEMPlanner], TensorDictModuleBase] | None = None,
+    gate: str | ReplanGate = "baseline",
+    fsa_window: int = 2000,
     logger: str | None = "csv",
     device: str | torch.device = "cpu",
     progress: bool = True,
@@ -159,8 +165,13 @@ def train(
         seed: run seed.
         out_dir: where ``metrics.csv``, the logger's files and the checkpoint go.
         resume: continue from ``out_dir/checkpoint.pt``.
-        policy_factory: wraps the CEM planner into the acting policy (e.g.
-            a gated planner); default acts with the planner itself.
+        gate: the replanning gate, a spec for :func:`~torchrl_aui.gates.make_gate`
+            (``"baseline"`` = PETS, ``"bicho:beta=8,lookahead=10"``...) or a
+            gate object. The acting policy is a
+            :class:`~torchrl_aui.gated.GatedPlanner` of the CEM planner and it.
+        fsa_window: with an FSA gate, after every model fit its step-0 error
+            distribution is recomputed on the last ``fsa_window`` transitions
+            under the new model (a sliding window of the data so far).
         logger: a TorchRL logger kind (``"csv"``, ``"tensorboard"``,
             ``"wandb"``, ``"mlflow"``) or ``None``.
         device: device of model and planning.
@@ -184,7 +195,8 @@ def train(
     torch.manual_seed(seed)
     model = make_model(task, preset, device=device)
     planner = make_planner(task, model, preset)
-    policy = policy_factory(planner) if policy_factory is not None else planner
+    gate = make_gate(gate) if isinstance(gate, str) else gate
+    policy = GatedPlanner(planner, gate)
     optimizer = torch.optim.Adam(model.parameters(), lr=preset.lr)
     buffer = ReplayBuffer(storage=LazyTensorStorage(preset.task_horizon * (episodes + 1)), batch_size=preset.batch_size)
     rows: list[dict] = []
@@ -200,6 +212,7 @@ def train(
         optimizer.load_state_dict(ckpt["optimizer"])
         buffer.extend(td_from_plain(ckpt["buffer"]))
         rows = list(ckpt["rows"])
+        gate.load_state_dict(ckpt["gate"])
         start_iteration = ckpt["iteration"] + 1
     elif (out_dir / "metrics.csv").exists():
         (out_dir / "metrics.csv").unlink()
@@ -207,10 +220,9 @@ def train(
     if start_iteration >= total_iterations:
         return RunResult(rows, model, planner, policy, out_dir)
 
-    env = make_env(task, device=device)
-    env.append_transform(InitTracker())
-    if hasattr(policy, "make_tensordict_primer"):
-        env.append_transform(policy.make_tensordict_primer())
+    env = policy.prepare_env(make_env(task, device=device))
+    timer = StepTimer()
+    env.append_transform(timer)
     remaining = total_iterations - start_iteration
     random_first = start_iteration == 0
     collector = Collector(
@@ -220,6 +232,7 @@ def train(
         init_random_frames=preset.task_horizon if random_first else 0,
         reset_at_each_iter=True,
     )
+    policy.reset_counters()
     fit = _ModelFit(model, buffer, preset, seed)
     fit.iteration = start_iteration
     trainer = Trainer(
@@ -249,56 +262,61 @@ def train(
         buffer.extend(batch.select(*TRANSITION_KEYS).reshape(-1))
         state["reward"] = float(batch["next", "reward"].sum())
         state["steps"] = batch.numel()
-        replan = batch.get(K.GATE_REPLAN, None)
-        is_random = fit.iteration == 0
-        if is_random:
-            state["replans"] = 0
-        elif replan is not None:
-            state["replans"] = int(replan.sum())
-        else:
-            state["replans"] = state["steps"]
-        state["pred_error"] = float("nan") if is_random else _pred_error(batch)
+        state["pred_error"] = float("nan") if fit.iteration == 0 else _pred_error(batch)
         return batch
 
+    def finish_row(row, t_log):
+        """Times up to now; called before the checkpoint is written and again after it."""
+        row["log_time"] = time.perf_counter() - t_log
+        row["iteration_time"] = row["episode_time"] + row["train_time"] + row["log_time"]
+        row["wall_time"] = time.perf_counter() - clock["t0"]
+        for k in METRICS:
+            row.setdefault(k, float("nan"))
+
     def on_post_steps():
-        now = time.perf_counter()
-        train_time = now - state["batch_start"]
-        fit.evaluate() if len(buffer) else None
+        fit.evaluate()
+        if isinstance(gate, FSA):
+            recent = buffer[max(len(buffer) - fsa_window, 0): len(buffer)]
+            gate.calibrate_from_model(model, recent["observation"], recent["action"], recent["next", "observation"])
+        t_log = time.perf_counter()
         c = _episode_counters(policy, planner)
         diff = {k: c[k] - last[k] for k in c}
         last.update(c)
-        t_log = time.perf_counter()
+        env_time = timer.seconds - last.get("env", 0.0)
+        last["env"] = timer.seconds
         row = {
             "iteration": fit.iteration,
             "episode_reward": state["reward"],
             "steps": state["steps"],
-            "replans": state["replans"],
-            "replan_rate": state["replans"] / state["steps"],
+            "replans": diff["replans"],
+            "replan_rate": diff["replans"] / state["steps"],
             "pred_error": state["pred_error"],
             "plan_time": diff["plan_time"],
             "gate_time": diff["gate_time"],
-            "env_time": max(state["episode_time"] - diff["plan_time"] - diff["gate_time"], 0.0),
-            "train_time": train_time,
+            "env_time": env_time,
+            "other_time": state["episode_time"] - diff["plan_time"] - diff["gate_time"] - env_time,
+            "train_time": t_log - state["batch_start"],
             "episode_time": state["episode_time"],
+            "plan_calls": diff["plan_calls"],
             "plan_model_rows": diff["plan_model_rows"],
             "gate_model_rows": diff["gate_model_rows"],
             "nonfinite": diff["nonfinite"],
             **fit.metrics,
         }
+        rows.append(row)
+        finish_row(row, t_log)
         if trainer.logger is not None:
             for k, v in row.items():
                 if isinstance(v, (int, float)) and math.isfinite(v):
                     trainer.logger.log_scalar(k, v, step=fit.iteration)
-        row["log_time"] = time.perf_counter() - t_log
-        row["iteration_time"] = row["episode_time"] + row["train_time"] + row["log_time"]
-        row["wall_time"] = time.perf_counter() - clock["t0"]
-        rows.append({k: row.get(k, float("nan")) for k in METRICS})
-        _write_csv(out_dir / "metrics.csv", rows)
         save_checkpoint(ckpt_path, {
             "task": task.name, "preset": dataclasses.asdict(preset), "seed": seed,
             "iteration": fit.iteration, "model": model.state_dict(), "optimizer": optimizer.state_dict(),
             "buffer": td_to_plain(buffer[: len(buffer)]), "rows": rows,
+            "gate": gate.state_dict(),
         })
+        finish_row(row, t_log)
+        _write_csv(out_dir / "metrics.csv", rows)
         pbar = getattr(trainer, "_pbar", None)
         if pbar is not None:
             pbar.set_postfix_str(f"it {fit.iteration} reward {row['episode_reward']:.1f} "
