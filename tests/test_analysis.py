@@ -1,0 +1,77 @@
+"""The paper's table columns on synthetic runs with known answers, and the reports' refusals."""
+import csv
+import importlib.util
+import json
+from pathlib import Path
+
+import pytest
+
+from torchrl_aui.analysis import MissingRunsError, exp1_row, exp2_row, skip_runs
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _rows(rewards, replan_rates, iteration_time, plan_time, steps=100):
+    return [{"iteration": i, "episode_reward": r, "replan_rate": q, "replans": q * steps, "steps": steps,
+             "iteration_time": iteration_time, "plan_time": plan_time, "gate_time": 0.0}
+            for i, (r, q) in enumerate(zip(rewards, replan_rates))]
+
+
+def test_skip_runs():
+    assert skip_runs([True, False, False, True, True, False]) == [2, 0, 1]
+    assert skip_runs([True] * 4) == [0, 0, 0, 0]
+    nskip1 = [t % 2 == 0 for t in range(200)]
+    assert sum(skip_runs(nskip1)) / len(skip_runs(nskip1)) == 1.0
+
+
+def test_exp1_row_known_values():
+    eps = [{"reward": r, "replans": rc, "steps": 200, "i": i, "wall": 2.0}
+           for r, rc, i in [(170.0, 50, 3.0), (174.0, 40, 4.0), (178.0, 30, 5.0)]]
+    row = exp1_row(eps)
+    assert row["Rw"] == 174.0 and row["RwMin"] == 170.0 and row["RwMax"] == 178.0
+    assert row["RwSTD"] == pytest.approx((32 / 3) ** 0.5)
+    assert row["Rc"] == 40.0 and row["RcSTD"] == pytest.approx((200 / 3) ** 0.5)
+    assert row["RcPer"] == pytest.approx(0.2)
+    assert row["i mean"] == 4.0 and row["wall [s]"] == 6.0
+
+
+def test_exp2_row_known_values():
+    # seed 0 peaks at episode 2, seed 1 at episode 3 (row 0 is the random episode)
+    runs = {0: _rows([-5, 50, 180, 170], [0, 1.0, 0.2, 0.1], 10.0, 8.0),
+            1: _rows([-4, 60, 150, 182], [0, 1.0, 0.3, 0.1], 10.0, 8.0)}
+    row = exp2_row(runs, baseline_episode_time=20.0)
+    assert row["Rw"] == 181.0 and row["RwSTD"] == 1.0
+    assert row["RcPer@Max"] == pytest.approx(0.15)  # (0.2 + 0.1) / 2
+    assert row["EpN@Max"] == 2.5
+    assert row["RelEp#@Max"] == pytest.approx((30 / 20 + 40 / 20) / 2)
+    assert row["RelPlan@Max"] == pytest.approx((24 / 20 + 32 / 20) / 2)
+    assert row["RcPer"] == pytest.approx((1.3 / 3 + 1.4 / 3) / 2)
+    assert row["plan time [s]"] == 32.0 and row["wall [s]"] == 40.0
+
+
+def test_exp2_row_refuses_incomplete():
+    runs = {0: _rows([-5, 50, 180], [0, 1, 1], 1.0, 1.0)}
+    with pytest.raises(MissingRunsError, match=r"missing seeds \[1, 2\]"):
+        exp2_row(runs, 1.0, expected_seeds=[0, 1, 2])
+    with pytest.raises(MissingRunsError, match="fewer than 5"):
+        exp2_row(runs, 1.0, expected_episodes=5)
+
+
+def test_exp2_report_names_missing_runs(tmp_path):
+    spec = importlib.util.spec_from_file_location("exp2_report", ROOT / "examples" / "exp2_report.py")
+    report = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(report)
+    (tmp_path / "experiment.json").write_text(json.dumps(
+        {"task": "pets_cartpole", "preset": "cpu", "episodes": 2, "seeds": [0, 1],
+         "methods": {"Baseline": "baseline", "NSKIP3": "nskip:n=3"}}))
+    for label, seeds in (("Baseline", [0, 1]), ("NSKIP3", [0])):
+        for seed in seeds:
+            d = tmp_path / label / f"seed{seed}"
+            d.mkdir(parents=True)
+            rows = _rows([-5, 50, 100], [0, 1, 1], 1.0, 1.0)[: 3 if seed == 0 else 2]
+            with open(d / "metrics.csv", "w", newline="") as f:
+                w = csv.DictWriter(f, fieldnames=list(rows[0]))
+                w.writeheader()
+                w.writerows(rows)
+    with pytest.raises(SystemExit, match=r"Baseline seed 1 \(1/2 planner episodes\); NSKIP3 seed 1 \(0/2"):
+        report.main(["--runs", str(tmp_path)])
