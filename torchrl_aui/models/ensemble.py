@@ -18,6 +18,17 @@ from torch.nn import functional as F
 
 __all__ = ["ProbabilisticEnsemble"]
 
+# MKL's batched sgemm is 2-4x slower on a [in, out] row-major weight with out <= 8
+# (the output layer of small-observation tasks) than on its column-major copy,
+# once there are a few rows; wider layers are faster row-major (1 thread, fp32).
+_NARROW_OUT = 8
+_NARROW_MIN_ROWS = 16
+# Many rows go through the layers in blocks whose activations ([E, block, width])
+# stay in cache: 1.2-1.4x faster at [5, 1600, 500]. Blocks are a multiple of 64
+# rows; their outputs matched the unblocked ones bitwise in every shape tried.
+_BLOCK_BYTES = 5 * 2**19
+_BLOCK_MIN_ROWS = 64
+
 
 def _add_delta(obs, pred):
     return obs + pred
@@ -140,6 +151,10 @@ class ProbabilisticEnsemble(TensorDictModuleBase):
     @torch.no_grad()
     def fit_normaliser(self, features: torch.Tensor) -> None:
         """Fits the input standardisation on ``features`` of shape ``[N, in_dim]``."""
+        if features.dim() < 1 or features.shape[-1] != self.in_dim:
+            raise ValueError(
+                f"fit_normaliser expects features of shape [N, {self.in_dim}], got {tuple(features.shape)}"
+            )
         features = features.reshape(-1, self.in_dim).to(self.input_loc)
         if not torch.isfinite(features).all():
             raise ValueError("fit_normaliser: the data contains NaN or inf")
@@ -149,21 +164,34 @@ class ProbabilisticEnsemble(TensorDictModuleBase):
 
     def raw(self, features: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Mean and bounded log-variance of the target for ``features [E, N, in_dim]``."""
-        if features.shape[0] != self.ensemble_size or features.shape[-1] != self.in_dim:
+        if features.dim() != 3 or features.shape[0] != self.ensemble_size or features.shape[-1] != self.in_dim:
             raise ValueError(
                 f"expected features of shape [{self.ensemble_size}, N, {self.in_dim}], "
                 f"got {tuple(features.shape)}"
             )
         h = (features - self.input_loc) / self.input_scale
-        last = len(self.weights) - 1
-        for i, (w, b) in enumerate(zip(self.weights, self.biases)):
-            h = torch.baddbmm(b, h, w)
-            if i < last:
-                h = F.silu(h)
+        rows = h.shape[1]
+        width = max(w.shape[-1] for w in self.weights)
+        block = max(_BLOCK_MIN_ROWS, _BLOCK_BYTES // (self.ensemble_size * width * h.element_size()))
+        block -= block % _BLOCK_MIN_ROWS
+        if rows > 2 * block:
+            h = torch.cat([self._mlp(h[:, i:i + block]) for i in range(0, rows, block)], dim=1)
+        else:
+            h = self._mlp(h)
         mean, logvar = h.split(self.out_dim, dim=-1)
         logvar = self.max_logvar - F.softplus(self.max_logvar - logvar)
         logvar = self.min_logvar + F.softplus(logvar - self.min_logvar)
         return mean, logvar
+
+    def _mlp(self, h: torch.Tensor) -> torch.Tensor:
+        last = len(self.weights) - 1
+        for i, (w, b) in enumerate(zip(self.weights, self.biases)):
+            if w.shape[-1] <= _NARROW_OUT and h.shape[1] >= _NARROW_MIN_ROWS:
+                w = w.mT.contiguous().mT
+            h = torch.baddbmm(b, h, w)
+            if i < last:
+                h = F.silu(h)
+        return h
 
     def predict(self, obs: torch.Tensor, action: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Next-observation mean and variance, member ``e`` evaluating row ``e``.
@@ -190,9 +218,11 @@ class ProbabilisticEnsemble(TensorDictModuleBase):
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         obs = tensordict.get(self.in_keys[0])
         action = tensordict.get(self.in_keys[1])
-        if obs.shape[-1] != self.obs_dim or action.shape[-1] != self.action_dim:
+        if (obs.shape[-1] != self.obs_dim or action.shape[-1] != self.action_dim
+                or obs.shape[:-1] != action.shape[:-1]):
             raise ValueError(
-                f"expected observation [..., {self.obs_dim}] and action [..., {self.action_dim}], "
+                f"expected observation [..., {self.obs_dim}] and action [..., {self.action_dim}] "
+                f"with the same batch dims, "
                 f"got {tuple(obs.shape)} and {tuple(action.shape)}"
             )
         batch = obs.shape[:-1]

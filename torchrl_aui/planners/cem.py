@@ -41,7 +41,7 @@ class CEMPlanner(MPCPlannerBase):
         planning_horizon: ``H``.
         population, elites, iterations, alpha: CEM sizes.
         warm_start: shift the previous plan instead of cold-starting.
-        device: overrides the env's device.
+        device: moves ``env`` (in place: its specs and ensemble) there.
 
     Examples:
         >>> import torch
@@ -80,9 +80,9 @@ class CEMPlanner(MPCPlannerBase):
             raise ValueError(f"elites ({elites}) must be in [1, population={population}]")
         if not 0.0 <= alpha < 1.0:
             raise ValueError(f"alpha must be in [0, 1), got {alpha}")
-        super().__init__(env, action_key=action_key)
         if device is not None:
-            self.to(device)
+            env = env.to(device)  # moves the specs (action bounds) with the ensemble
+        super().__init__(env, action_key=action_key)
         self.horizon = planning_horizon
         self.population = population
         self.elites = elites
@@ -230,7 +230,7 @@ class CEMPlanner(MPCPlannerBase):
         plan = self._plan(tensordict)
         batch = tensordict.batch_size
         n = plan.shape[0]
-        self.write_imagination(tensordict, tensordict.get(self._keys["observation"]).reshape(n, -1), plan)
+        self.write_imagination(tensordict, tensordict.get(self._keys["observation"]).reshape(n, -1).to(plan), plan)
         H, A = plan.shape[1:]
         tensordict.set(self._keys["plan_action"], plan.reshape(*batch, H, A))
         tensordict.set(

@@ -5,7 +5,9 @@ over the horizon, no tensordicts and no environment calls inside it.
 
 Particle ``p`` of every candidate is propagated by member ``p % E`` for the
 whole trajectory (TS-infinity). States are kept as ``[E, rows, O]`` so that
-each step is one stacked forward over all members.
+each step is one stacked forward over all members. Only the dynamics are
+stepped one at a time: the whole trajectory is kept, and rewards and
+terminations are evaluated once over all steps after the loop.
 """
 from __future__ import annotations
 
@@ -17,6 +19,10 @@ import torch
 from ..models.ensemble import ProbabilisticEnsemble
 
 __all__ = ["Imagination", "imagine", "check_particles"]
+
+# Below this many candidates the shared first step saves little, and BLAS may
+# take a different kernel for so few rows (last-bit differences).
+_SHARED_START_MIN_ROWS = 64
 
 
 @dataclass
@@ -63,14 +69,22 @@ def imagine(
 ) -> Imagination:
     """Propagates ``particles`` TS-inf particles per candidate action sequence.
 
+    The first step, where a candidate's particles share their state and
+    action, is predicted once per candidate (when there are many candidates)
+    and then sampled per particle; the result equals predicting every
+    particle up to BLAS rounding. Memory grows as ``H * N * K * particles *
+    (O + A)``.
+
     Args:
         model: the ensemble (``E`` members).
-        reward_fn: batched ``r(obs, action, next_obs)``.
+        reward_fn: ``r(obs, action, next_obs)``, batched over any leading
+            dims; it is called once with ``[H, E, rows, .]`` tensors.
         obs: start states ``[N, O]``.
         actions: candidate sequences ``[N, K, H, A]``.
         particles: particles per candidate, a multiple of ``E``.
-        termination_fn: optional ``done(obs, action, next_obs)``; rewards after
-            a particle's first termination are not counted.
+        termination_fn: optional boolean ``done(obs, action, next_obs)``,
+            batched and called like ``reward_fn``; rewards after a particle's
+            first termination are not counted.
         stats: also return per-step state and reward distributions.
     """
     E = model.ensemble_size
@@ -78,29 +92,37 @@ def imagine(
     N, K, H, A = actions.shape
     O = obs.shape[-1]
     rows = N * K * m
-    # state[e, (n, k, j)] is particle j * E + e of candidate k of start n
-    state = obs.view(1, N, 1, 1, O).expand(E, N, K, m, O).reshape(E, rows, O)
-    act = actions.permute(2, 0, 1, 3).unsqueeze(0).unsqueeze(-2)  # [1, H, N, K, 1, A]
-    act = act.expand(E, H, N, K, m, A).reshape(E, H, rows, A)
-    total = state.new_zeros(E, rows)
-    alive = None
+    # states[t, e, (n, k, j)] is particle j * E + e of candidate k of start n at step t
+    states = obs.new_empty(H + 1, E, rows, O)
+    states[0].view(E, N, K, m, O).copy_(obs.view(1, N, 1, 1, O).expand(E, N, K, m, O))
+    act = actions.permute(2, 0, 1, 3).reshape(H, 1, N, K, 1, A)
+    act = act.expand(H, E, N, K, m, A).reshape(H, E, rows, A)
     if stats:
-        locs, vars_, rewards = [], [], []
+        locs = obs.new_empty(E, H, rows, O)
+        vars_ = obs.new_empty(E, H, rows, O)
     for t in range(H):
-        a = act[:, t]
-        loc, var = model.predict(state, a)
-        nxt = loc + var.sqrt() * torch.randn_like(loc)
-        r = reward_fn(state, a, nxt)
-        if termination_fn is not None:
-            alive = torch.ones_like(r, dtype=torch.bool) if alive is None else alive
-            r = r * alive
-            alive = alive & ~termination_fn(state, a, nxt).reshape(alive.shape)
-        total = total + r
+        nxt = states[t + 1].normal_()
+        if t == 0 and m > 1 and N * K >= _SHARED_START_MIN_ROWS:
+            # all particles of a candidate start from the same state: predict once per candidate
+            a0 = actions[:, :, 0].reshape(1, N * K, A).expand(E, N * K, A)
+            loc, var = model.predict(states[0].view(E, N * K, m, O)[:, :, 0], a0)
+            loc, var = loc.unsqueeze(2), var.unsqueeze(2)
+            nxt = nxt.view(E, N * K, m, O)
+        else:
+            loc, var = model.predict(states[t], act[t])
+        nxt.mul_(var.sqrt()).add_(loc)
         if stats:
-            locs.append(loc)
-            vars_.append(var)
-            rewards.append(r)
-        state = nxt
+            locs[:, t].view_as(nxt).copy_(loc)
+            vars_[:, t].view_as(nxt).copy_(var)
+    r = reward_fn(states[:-1], act, states[1:]).reshape(H, E, rows)
+    if termination_fn is not None:
+        done = termination_fn(states[:-1], act, states[1:]).reshape(H, E, rows)
+        alive = torch.ones_like(done)
+        alive[1:] = ~done[:-1].to(torch.uint8).cummax(0).values.bool()
+        r = r * alive
+    total = r[0]
+    for t in range(1, H):
+        total = total + r[t]
     # [E, N, K, m] -> mean over members and particles
     returns = total.view(E, N, K, m).mean(dim=(0, 3))
     bad = ~torch.isfinite(returns)
@@ -109,9 +131,9 @@ def imagine(
         returns = returns.masked_fill(bad, float("-inf"))
     out = Imagination(returns=returns, num_nonfinite=num_bad)
     if stats:
-        loc = torch.stack(locs, 1).view(E, H, N, K, m, O)
-        var = torch.stack(vars_, 1).view(E, H, N, K, m, O)
-        rew = torch.stack(rewards, 1).view(E, H, N, K, m)
+        loc = locs.view(E, H, N, K, m, O)
+        var = vars_.view(E, H, N, K, m, O)
+        rew = r.transpose(0, 1).contiguous().view(E, H, N, K, m)
         mix_loc = loc.mean(dim=(0, 4))
         total_var = var.mean(dim=(0, 4)) + loc.var(dim=(0, 4), unbiased=False)
         member_loc = loc.mean(dim=4)  # [E, H, N, K, O]
