@@ -32,7 +32,7 @@ def main(argv=None):
                    help="gate specs without their threshold")
     p.add_argument("--targets", type=float, nargs="+", default=[0.5, 0.25, 0.1])
     p.add_argument("--episodes", type=int, default=2, help="calibration episodes per iteration")
-    p.add_argument("--iterations", type=int, default=6)
+    p.add_argument("--iterations", type=int, default=8)
     p.add_argument("--check-seeds", type=int, default=3)
     p.add_argument("--out", default="runs/calibration")
     args = p.parse_args(argv)

@@ -460,3 +460,13 @@ def test_docs_examples_run():
     namespace: dict = {}
     for block in blocks:
         exec(compile(block, "docs/gates.md", "exec"), namespace)
+
+
+def test_calibration_secant_step():
+    from torchrl_aui.gates.calibrate import _secant
+
+    # rate falls by 0.21 per doubling: reaching 0.25 from 0.35 needs 2 * 2 ** (0.10 / 0.21)
+    assert _secant([(1.0, 0.56), (2.0, 0.35)], 0.25, 2.3) == pytest.approx(2.0 * 2 ** (0.10 / 0.21))
+    assert _secant([(1.0, 0.30), (2.0, 0.35)], 0.25, 2.3) == 2.3  # noisy inversion: keep the proposal
+    assert _secant([(1.0, 0.9), (1.1, 0.89)], 0.1, 1.2) == pytest.approx(4.4)  # capped at a factor 4
+    assert _secant([(1.0, 0.56)], 0.25, 1.7) == 1.7

@@ -62,6 +62,28 @@ def threshold_for_rate(scores: torch.Tensor, forced: int, steps: int, target: fl
     return math.nextafter(value, math.inf) if strict else value
 
 
+def _secant(history: list[tuple[float, float]], target: float, proposal: float) -> float:
+    """Refines ``proposal`` by the secant through the two latest runs, in log-threshold.
+
+    The score quantiles of one run underestimate the move needed, because
+    skipping more makes later plan steps (and their scores) more common;
+    the rate measured at two thresholds shows how far it really moves. Used
+    only when both thresholds are positive and the rate fell as the
+    threshold rose (a noisy inversion keeps the quantile proposal); the step
+    is capped at a factor 4.
+    """
+    if len(history) < 2:
+        return proposal
+    (t_a, r_a), (t_b, r_b) = history[-2], history[-1]
+    if t_a <= 0 or t_b <= 0 or t_a == t_b or r_a == r_b:
+        return proposal
+    slope = (r_b - r_a) / (math.log(t_b) - math.log(t_a))
+    if slope >= 0:
+        return proposal
+    step = (target - r_b) / slope
+    return float(t_b * math.exp(max(min(step, math.log(4.0)), -math.log(4.0))))
+
+
 def _run(env: EnvBase, policy, steps: int, episodes: int, gate: ReplanGate) -> TensorDictBase:
     keys = gate.keys
     out = []
@@ -164,6 +186,8 @@ def calibrate_threshold(
         if math.isnan(value):
             break
         proposal = gate.threshold_from_score(value)
+        if isinstance(proposal, float):
+            proposal = _secant(history, target_rate, proposal)
         if not strict_side < proposal < loose_side and math.isfinite(strict_side) and math.isfinite(loose_side):
             proposal = type(proposal)((strict_side + loose_side) / 2)
         if any(proposal == t for t, _ in history):
