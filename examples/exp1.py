@@ -34,11 +34,10 @@ from torchrl_aui import keys as K
 
 CARTPOLE_SWEEP = (
     ["baseline"] + [f"nskip:n={n}" for n in (1, 2, 3, 5, 7, 9)]
-    + [f"fsa:c={c}" for c in (0.25, 0.5, 0.75, 0.9, 0.99)]
+    + [f"fsa:c={c}" for c in (0.5, 0.9, 0.99)]
     + [f"cb:c={c}" for c in (0.5, 1.0, 1.75)]
-    + [f"fut:beta={b},lookahead=1" for b in (0.05, 0.15, 0.8, 2, 4, 16)]
-    + [f"bicho:beta={b},lookahead=10" for b in (0.2, 1, 8, 32, 128)]
-    + [f"bicho:beta={b},lookahead=20" for b in (1, 8, 64)]
+    + [f"fut:beta={b},lookahead=1" for b in (0.15, 0.8, 2, 4, 16)]
+    + [f"bicho:beta={b},lookahead=10" for b in (1, 4, 16, 64)]
 )
 
 # Appendix table "CP" of the paper (pre-trained dynamics, PETS full size, 10 runs).

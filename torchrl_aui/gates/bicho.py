@@ -35,11 +35,6 @@ class BICHO(ProjectionGate):
 
     required = ("observation", "plan_action", "reward_loc", "reward_scale")
 
-    def __init__(self, beta: float, lookahead: int, *, planner=None, particles: int | None = None,
-                 reduce: str = "sum", align: str = "time", var_floor: float = 1e-6):
-        super().__init__(beta, lookahead, planner=planner, particles=particles, reduce=reduce,
-                         align=align, var_floor=var_floor)
-
     def distributions(self, td, im, ref):
         q_loc = gather_steps(td.get(self.keys["reward_loc"]), ref)
         q_scale = gather_steps(td.get(self.keys["reward_scale"]), ref)

@@ -35,6 +35,11 @@ class CEMPlanner(MPCPlannerBase):
     and reward distributions that the replanning gates read (keys in
     :mod:`torchrl_aui.keys`). Rows in a batch are planned independently.
 
+    ``in_keys`` lists only the observation, the one required input; the
+    warm-start entries (``is_init`` and the stored plan and step) are read
+    when present, so a wrapper that selects inputs must keep them (as
+    :class:`~torchrl_aui.gated.GatedPlanner` does).
+
     Args:
         env: an :class:`~torchrl_aui.planners.EnsembleModelEnv` (its ensemble,
             reward, particles and action bounds are used).
