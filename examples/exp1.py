@@ -16,6 +16,7 @@ from __future__ import annotations
 import argparse
 import json
 import multiprocessing as mp
+import re
 import time
 from collections import defaultdict
 from pathlib import Path
@@ -153,9 +154,11 @@ def plot(records: list[dict], rows: list[dict], out: Path, H: int, title: str):
     fig, ax = plt.subplots(figsize=(7, 4.5))
     families = defaultdict(list)
     for row in rows:
-        fam = "".join(ch for ch in row["Method"].split("β")[0] if ch.isalpha()) or row["Method"]
-        if row["Method"].startswith(("FUT", "BICHO")):
-            fam = row["Method"].split("β")[0]
+        label = row["Method"]
+        if label.startswith(("FUT", "BICHO")):  # one curve per look-ahead and option, over beta
+            fam = re.sub(r"β[0-9.e+-]+", "", label)
+        else:  # one curve per gate, over its parameter
+            fam = re.match(r"[A-Za-z]+", label).group(0)
         families[fam].append(row)
     for fam, rs in families.items():
         rs = sorted(rs, key=lambda r: r["RcPer"])
