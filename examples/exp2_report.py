@@ -106,7 +106,7 @@ def plot(runs, base_ep, out: Path, exp):
         axes[0].axvline(x[-1], color=line.get_color(), ls=":", lw=1)
         ep = np.arange(rew.shape[1])
         axes[1].plot(ep[1:], rate.mean(0)[1:] * 100, marker="o", ms=3, label=label)
-        axes[2].plot(ep[1:], np.nanmean(err, 0)[1:], marker="o", ms=3, label=label)
+        axes[2].plot(ep[1:], err[:, 1:].mean(0), marker="o", ms=3, label=label)
     axes[0].set_xlabel("relative wall time [baseline episodes]")
     axes[0].set_ylabel("episode reward (mean, min-max band)")
     axes[1].set_xlabel("episode")
