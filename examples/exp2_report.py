@@ -62,17 +62,24 @@ def main(argv=None):
     base = runs[args.baseline]
     base_ep = float(np.mean([np.mean([r["iteration_time"] for r in rows[1:]]) for rows in base.values()]))
     base_plan = float(np.mean([sum(r["plan_time"] + r["gate_time"] for r in rows) for rows in base.values()]))
+
+    def model_rows(by_seed):  # ensemble forward rows of planning + gating: compute, independent of load
+        return float(np.mean([sum(r["plan_model_rows"] + r["gate_model_rows"] for r in rows)
+                              for rows in by_seed.values()]))
+
+    base_rows = model_rows(base)
     table = []
     for label, by_seed in runs.items():
         row = {"Method": label, **exp2_row(by_seed, base_ep)}
         row["plan vs baseline"] = row["plan time [s]"] / base_plan
+        row["compute vs baseline"] = model_rows(by_seed) / base_rows
         paper = PAPER_CP.get(label) if exp["task"] == "pets_cartpole" else None
         row.update(dict(zip(PAPER_COLUMNS, paper)) if paper else {c: None for c in PAPER_COLUMNS})
         table.append(row)
     base_rw = next(r["Rw"] for r in table if r["Method"] == args.baseline)
     for row in table:
         row["Rw / baseline"] = row["Rw"] / base_rw
-    cols = ["Method", *EXP2_COLUMNS, "plan vs baseline", "Rw / baseline", *PAPER_COLUMNS]
+    cols = ["Method", *EXP2_COLUMNS, "plan vs baseline", "compute vs baseline", "Rw / baseline", *PAPER_COLUMNS]
     fmt = lambda v: "–" if v is None else (f"{v:.3f}" if isinstance(v, float) and abs(v) < 10 else  # noqa: E731
                                            f"{v:.1f}" if isinstance(v, float) else str(v))
     lines = [f"{exp['task']}, preset {exp['preset']}, {exp['episodes']} planner episodes, seeds {exp['seeds']}; "
