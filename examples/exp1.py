@@ -24,7 +24,7 @@ from pathlib import Path
 import torch
 from tqdm import tqdm
 
-from torchrl_aui.analysis import EXP1_COLUMNS, exp1_row, skip_runs
+from torchrl_aui.analysis import EXP1_COLUMNS, exp1_row, prediction_errors, skip_runs
 from torchrl_aui.factory import make_planner
 from torchrl_aui.gated import GatedPlanner
 from torchrl_aui.gates import FSA
@@ -98,9 +98,7 @@ def run_episode(checkpoint: str, spec: str, seed: int, fsa_errors: str | None) -
     td = env.rollout(preset.task_horizon, policy=policy, break_when_any_done=True)
     wall = time.perf_counter() - start
     replanned = td[K.GATE_REPLAN].reshape(-1).tolist()
-    step = td[K.PLAN_STEP].reshape(-1)
-    pred = td[K.PLAN_OBS_LOC].gather(1, step.view(-1, 1, 1).expand(-1, 1, task.obs_dim)).squeeze(1)
-    err = (td["next", "observation"] - pred).norm(dim=-1)
+    err, step = prediction_errors(td)
     H = preset.plan_horizon
     err_sum = torch.zeros(H).index_add_(0, step, err)
     err_cnt = torch.zeros(H).index_add_(0, step, torch.ones_like(err))

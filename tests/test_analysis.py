@@ -6,7 +6,7 @@ from pathlib import Path
 
 import pytest
 
-from torchrl_aui.analysis import MissingRunsError, exp1_row, exp2_row, skip_runs
+from torchrl_aui.analysis import MissingRunsError, exp1_row, exp2_row, prediction_errors, skip_runs
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -75,3 +75,18 @@ def test_exp2_report_names_missing_runs(tmp_path):
                 w.writerows(rows)
     with pytest.raises(SystemExit, match=r"Baseline seed 1 \(1/2 planner episodes\); NSKIP3 seed 1 \(0/2"):
         report.main(["--runs", str(tmp_path)])
+
+
+def test_prediction_errors_reads_the_executed_plan_step():
+    import torch
+    from tensordict import TensorDict
+
+    loc = torch.zeros(3, 4, 2)
+    loc[0, 0] = torch.tensor([1.0, 0.0])
+    loc[1, 2] = torch.tensor([0.0, 2.0])
+    td = TensorDict({("plan", "obs", "loc"): loc, ("plan", "step"): torch.tensor([[0], [2], [3]]),
+                     ("next", "observation"): torch.tensor([[4.0, 4.0], [0.0, 2.0], [3.0, 4.0]])}, [3])
+    err, step = prediction_errors(td)
+    assert step.tolist() == [0, 2, 3]
+    assert torch.allclose(err, torch.tensor([5.0, 0.0, 5.0]))
+    assert prediction_errors(TensorDict({}, [3])) is None

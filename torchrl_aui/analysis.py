@@ -10,8 +10,12 @@ import math
 from typing import Mapping, Sequence
 
 import numpy as np
+import torch
 
-__all__ = ["EXP1_COLUMNS", "EXP2_COLUMNS", "exp1_row", "exp2_row", "skip_runs", "MissingRunsError"]
+from . import keys as K
+
+__all__ = ["EXP1_COLUMNS", "EXP2_COLUMNS", "exp1_row", "exp2_row", "skip_runs", "prediction_errors",
+           "MissingRunsError"]
 
 EXP1_COLUMNS = ("Rw", "RwSTD", "Rc", "RcSTD", "RcPer", "i mean", "i STD", "RwMin", "RwMax", "wall [s]")
 EXP2_COLUMNS = ("Rw", "RwSTD", "RcPer@Max", "EpN@Max", "RelEp#@Max", "RelPlan@Max", "RcPer", "plan time [s]", "wall [s]")
@@ -19,6 +23,21 @@ EXP2_COLUMNS = ("Rw", "RwSTD", "RcPer@Max", "EpN@Max", "RelEp#@Max", "RelPlan@Ma
 
 class MissingRunsError(ValueError):
     """A report was asked for over an incomplete set of runs."""
+
+
+def prediction_errors(td) -> tuple[torch.Tensor, torch.Tensor] | None:
+    """``(||s_{t+1} - plan.obs.loc[step]||, step)`` for every executed step of collected data ``[T]``.
+
+    ``None`` when the data holds no plan (a random episode).
+    """
+    loc, step = td.get(K.PLAN_OBS_LOC, None), td.get(K.PLAN_STEP, None)
+    if loc is None or step is None:
+        return None
+    step = step.reshape(-1).long()
+    loc = loc.reshape(step.shape[0], *loc.shape[-2:])
+    pred = loc.gather(1, step.view(-1, 1, 1).expand(-1, 1, loc.shape[-1])).squeeze(1)
+    err = (td["next", "observation"].reshape(pred.shape) - pred).norm(dim=-1)
+    return err, step
 
 
 def skip_runs(replanned: Sequence[bool]) -> list[int]:

@@ -14,6 +14,7 @@ import math
 import time
 from dataclasses import dataclass
 from pathlib import Path
+
 import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
@@ -22,7 +23,7 @@ from torchrl.data import LazyTensorStorage, ReplayBuffer
 from torchrl.trainers import Trainer
 from torchrl.trainers.trainers import DefaultOptimizationStepper
 
-from .. import keys as K
+from ..analysis import prediction_errors
 from ..factory import make_model, make_planner
 from ..gated import GatedPlanner
 from ..gates import FSA, ReplanGate, make_gate
@@ -93,8 +94,6 @@ class _ModelFit:
         return self.train_data[idx]
 
     def evaluate(self):
-        if not len(self.buffer):
-            return
         tr = evaluate(self.model, self.train_data)
         ho = evaluate(self.model, self.holdout)
         self.metrics = {"train_nll": tr["nll"], "train_mse": tr["mse"],
@@ -112,25 +111,16 @@ def _episode_counters(policy: GatedPlanner, planner: CEMPlanner) -> dict[str, fl
             "replans": c["replans"], "nonfinite": planner.counters["nonfinite"]}
 
 
-def _pred_error(batch: TensorDictBase) -> float:
-    """Mean ``||s_{t+1} - plan.obs.loc[step]||`` of the executed steps (NaN for the random episode)."""
-    loc = batch.get(K.PLAN_OBS_LOC, None)
-    step = batch.get(K.PLAN_STEP, None)
-    if loc is None or step is None:
-        return float("nan")
-    pred = loc.gather(-2, step.long().clamp_max(loc.shape[-2] - 1).unsqueeze(-1).expand(*step.shape[:-1], 1, loc.shape[-1]))
-    return float((batch["next", "observation"] - pred.squeeze(-2)).norm(dim=-1).mean())
-
-
 def _make_logger(kind: str | None, out_dir: Path, name: str):
     if kind in (None, "none"):
         return None
     from torchrl.record.loggers import get_logger
 
-    kwargs = {"log_dir": str(out_dir)} if kind in ("csv", "tensorboard") else {}
+    if kind == "csv":
+        return get_logger("csv", logger_name=str(out_dir), experiment_name=name, log_dir=str(out_dir))
     if kind == "tensorboard":
-        kwargs = {"log_dir": str(out_dir / "tensorboard")}
-    return get_logger(kind, logger_name=str(out_dir) if kind == "csv" else "", experiment_name=name, **kwargs)
+        return get_logger("tensorboard", logger_name="", experiment_name=name, log_dir=str(out_dir / "tensorboard"))
+    return get_logger(kind, logger_name="", experiment_name=name)
 
 
 def train(
@@ -262,7 +252,8 @@ def train(
         buffer.extend(batch.select(*TRANSITION_KEYS).reshape(-1))
         state["reward"] = float(batch["next", "reward"].sum())
         state["steps"] = batch.numel()
-        state["pred_error"] = float("nan") if fit.iteration == 0 else _pred_error(batch)
+        errors = None if fit.iteration == 0 else prediction_errors(batch)
+        state["pred_error"] = float("nan") if errors is None else float(errors[0].mean())
         return batch
 
     def finish_row(row, t_log):
