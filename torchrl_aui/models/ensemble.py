@@ -16,6 +16,8 @@ from tensordict.utils import NestedKey
 from torch import nn
 from torch.nn import functional as F
 
+from ..tasks.base import add_delta, delta_target, identity
+
 __all__ = ["ProbabilisticEnsemble"]
 
 # MKL's batched sgemm is 2-4x slower on a [in, out] row-major weight with out <= 8
@@ -28,18 +30,6 @@ _NARROW_MIN_ROWS = 16
 # rows; their outputs matched the unblocked ones bitwise in every shape tried.
 _BLOCK_BYTES = 5 * 2**19
 _BLOCK_MIN_ROWS = 64
-
-
-def _add_delta(obs, pred):
-    return obs + pred
-
-
-def _delta_target(obs, next_obs):
-    return next_obs - obs
-
-
-def _identity(obs):
-    return obs
 
 
 class ProbabilisticEnsemble(TensorDictModuleBase):
@@ -103,9 +93,9 @@ class ProbabilisticEnsemble(TensorDictModuleBase):
         self.obs_dim = obs_dim
         self.action_dim = action_dim
         self.ensemble_size = ensemble_size
-        self.obs_preproc = obs_preproc or _identity
-        self.obs_postproc = obs_postproc or _add_delta
-        self.targ_proc = targ_proc or _delta_target
+        self.obs_preproc = obs_preproc or identity
+        self.obs_postproc = obs_postproc or add_delta
+        self.targ_proc = targ_proc or delta_target
         with torch.no_grad():
             feat_dim = self.obs_preproc(torch.zeros(1, obs_dim)).shape[-1]
             targ_dim = self.targ_proc(torch.zeros(1, obs_dim), torch.zeros(1, obs_dim)).shape[-1]

@@ -72,15 +72,18 @@ class Preset:
         return dataclasses.replace(self, **changes)
 
 
-def _delta_target(obs: torch.Tensor, next_obs: torch.Tensor) -> torch.Tensor:
+def delta_target(obs: torch.Tensor, next_obs: torch.Tensor) -> torch.Tensor:
+    """Default training target: the state delta."""
     return next_obs - obs
 
 
-def _add_delta(obs: torch.Tensor, pred: torch.Tensor) -> torch.Tensor:
+def add_delta(obs: torch.Tensor, pred: torch.Tensor) -> torch.Tensor:
+    """Default post-processing: next state = state + predicted delta."""
     return obs + pred
 
 
-def _identity(obs: torch.Tensor) -> torch.Tensor:
+def identity(obs: torch.Tensor) -> torch.Tensor:
+    """Default pre-processing: the observation itself."""
     return obs
 
 
@@ -113,9 +116,9 @@ class Task:
     action_dim: int
     reward_fn: Callable[[torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor]
     presets: dict[str, Preset]
-    obs_preproc: Callable[[torch.Tensor], torch.Tensor] = _identity
-    obs_postproc: Callable[[torch.Tensor, torch.Tensor], torch.Tensor] = _add_delta
-    targ_proc: Callable[[torch.Tensor, torch.Tensor], torch.Tensor] = _delta_target
+    obs_preproc: Callable[[torch.Tensor], torch.Tensor] = identity
+    obs_postproc: Callable[[torch.Tensor, torch.Tensor], torch.Tensor] = add_delta
+    targ_proc: Callable[[torch.Tensor, torch.Tensor], torch.Tensor] = delta_target
     termination_fn: Callable | None = None
     action_low: float | tuple | None = None
     action_high: float | tuple | None = None
