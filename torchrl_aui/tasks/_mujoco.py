@@ -4,6 +4,7 @@ from __future__ import annotations
 import os
 from importlib import resources
 
+import gymnasium as gym
 import mujoco
 import numpy as np
 from gymnasium.envs.mujoco import MujocoEnv
@@ -36,6 +37,22 @@ def gymnasium_asset_path(filename: str) -> str:
             f"gymnasium ships no model file {filename!r}; available: {sorted(os.listdir(folder))}"
         )
     return path
+
+
+def gym_env_factory(env_id: str, entry_point=None, max_episode_steps: int | None = None):
+    """``make_base_env`` for :class:`~torchrl_aui.tasks.Task`: a TorchRL ``GymEnv`` of ``env_id``.
+
+    With ``entry_point`` the id is first registered with gymnasium (once).
+    """
+    from torchrl.envs import GymEnv
+
+    if entry_point is not None and env_id not in gym.registry:
+        gym.register(env_id, entry_point=entry_point, max_episode_steps=max_episode_steps)
+
+    def make(device="cpu", **kwargs):
+        return GymEnv(env_id, device=device, **kwargs)
+
+    return make
 
 
 class PetsMujocoEnv(MujocoEnv):

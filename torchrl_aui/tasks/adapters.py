@@ -14,10 +14,11 @@ import gymnasium as gym
 import mujoco
 import numpy as np
 import torch
-from torchrl.envs import CatTensors, Compose, DoubleToFloat, GymEnv, GymWrapper, TransformedEnv
+from torchrl.envs import CatTensors, Compose, DoubleToFloat, GymWrapper, TransformedEnv
 
 from . import halfcheetah as _hc
-from .base import Preset, Task, register_task
+from ._mujoco import gym_env_factory
+from .base import PETS_DECAYS_3X200, PETS_DECAYS_3X500, Preset, Task, register_task
 
 __all__ = [
     "tolerance",
@@ -32,8 +33,6 @@ __all__ = [
     "dmc_cheetah_run_reward",
 ]
 
-_WD_CARTPOLE = (1e-4, 2.5e-4, 2.5e-4, 5e-4)
-_WD_PUSHER = (2.5e-4, 5e-4, 5e-4, 7.5e-4)
 
 
 def _presets(*, task_horizon: int, plan_horizon: int, paper_pop: int, paper_hidden: int,
@@ -112,8 +111,7 @@ def gym_pusher_reward(obs: torch.Tensor, action: torch.Tensor, next_obs: torch.T
     )
 
 
-def _make_gym_pusher(device="cpu", **kwargs):
-    return GymEnv("Pusher-v5", device=device, **kwargs)
+_make_gym_pusher = gym_env_factory("Pusher-v5")
 
 
 register_task(
@@ -127,7 +125,7 @@ register_task(
         action_high=2.0,
         description="gymnasium Pusher-v5, 100 steps, dt 0.05",
         presets=_presets(task_horizon=100, plan_horizon=25, paper_pop=500, paper_hidden=200, paper_layers=3,
-                         weight_decays=_WD_PUSHER, cpu_episodes=15, paper_episodes=100),
+                         weight_decays=PETS_DECAYS_3X200, cpu_episodes=15, paper_episodes=100),
     )
 )
 
@@ -147,8 +145,7 @@ def inverted_pendulum_reward(obs: torch.Tensor, action: torch.Tensor, next_obs: 
     return alive.to(next_obs.dtype)
 
 
-def _make_gym_invertedpendulum(device="cpu", **kwargs):
-    return GymEnv("InvertedPendulum-v5", device=device, **kwargs)
+_make_gym_invertedpendulum = gym_env_factory("InvertedPendulum-v5")
 
 
 register_task(
@@ -163,7 +160,7 @@ register_task(
         action_high=3.0,
         description="gymnasium InvertedPendulum-v5 (terminates when |angle| > 0.2), 1000 steps, dt 0.04",
         presets=_presets(task_horizon=1000, plan_horizon=25, paper_pop=400, paper_hidden=500, paper_layers=3,
-                         weight_decays=_WD_CARTPOLE, cpu_episodes=10, paper_episodes=15),
+                         weight_decays=PETS_DECAYS_3X500, cpu_episodes=10, paper_episodes=15),
     )
 )
 
@@ -238,7 +235,7 @@ register_task(
         action_high=1.0,
         description="dm_control cartpole-swingup, obs [x, cos, sin, x_dot, angle_dot], 1000 steps, dt 0.01",
         presets=_presets(task_horizon=1000, plan_horizon=25, paper_pop=400, paper_hidden=500, paper_layers=3,
-                         weight_decays=_WD_CARTPOLE, cpu_episodes=10, paper_episodes=15),
+                         weight_decays=PETS_DECAYS_3X500, cpu_episodes=10, paper_episodes=15),
     )
 )
 

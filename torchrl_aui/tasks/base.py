@@ -15,6 +15,10 @@ import torch
 from torchrl.envs import DoubleToFloat, EnvBase, TransformedEnv
 
 __all__ = [
+    "PETS_DECAYS_3X500",
+    "PETS_DECAYS_3X200",
+    "PETS_DECAYS_4X200",
+    "DECAYS_3X200",
     "Preset",
     "Task",
     "register_task",
@@ -22,6 +26,13 @@ __all__ = [
     "list_tasks",
     "make_env",
 ]
+
+
+# Per-layer weight decays of the PETS configs (hidden layers x width; one value per linear layer).
+PETS_DECAYS_3X500 = (1e-4, 2.5e-4, 2.5e-4, 5e-4)  # Cartpole
+PETS_DECAYS_3X200 = (2.5e-4, 5e-4, 5e-4, 7.5e-4)  # Pusher
+PETS_DECAYS_4X200 = (2.5e-5, 5e-5, 7.5e-5, 7.5e-5, 1e-4)  # Reacher, HalfCheetah
+DECAYS_3X200 = (2.5e-5, 5e-5, 7.5e-5, 1e-4)  # the 4x200 decays for a 3x200 cpu-sized net
 
 
 @dataclass(frozen=True)
@@ -45,7 +56,7 @@ class Preset:
     ensemble_size: int = 5
     hidden: int = 200
     num_layers: int = 4
-    weight_decays: tuple[float, ...] = (2.5e-5, 5e-5, 7.5e-5, 7.5e-5, 1e-4)
+    weight_decays: tuple[float, ...] = PETS_DECAYS_4X200
     lr: float = 1e-3
     epochs: int = 5
     batch_size: int = 32

@@ -1,13 +1,11 @@
 """PETS Cartpole swing-up (the PETS paper's ``MBRLCartpole``), rebuilt for current MuJoCo."""
 from __future__ import annotations
 
-import gymnasium as gym
 import numpy as np
 import torch
-from torchrl.envs import GymEnv
 
-from ._mujoco import PetsMujocoEnv
-from .base import Preset, Task, register_task
+from ._mujoco import PetsMujocoEnv, gym_env_factory
+from .base import PETS_DECAYS_3X500, Preset, Task, register_task
 
 POLE_LENGTH = 0.6
 ENV_ID = "torchrl_aui/PetsCartpole-v0"
@@ -52,12 +50,7 @@ def cartpole_preproc(obs: torch.Tensor) -> torch.Tensor:
     return torch.cat([theta.sin(), theta.cos(), obs[..., :1], obs[..., 2:]], dim=-1)
 
 
-if ENV_ID not in gym.registry:
-    gym.register(ENV_ID, entry_point=PetsCartpoleEnv, max_episode_steps=200)
-
-
-def _make(device="cpu", **kwargs):
-    return GymEnv(ENV_ID, device=device, **kwargs)
+_make = gym_env_factory(ENV_ID, PetsCartpoleEnv, 200)
 
 
 CARTPOLE = register_task(
@@ -75,13 +68,13 @@ CARTPOLE = register_task(
             "cpu": Preset(
                 task_horizon=200, plan_horizon=25, population=100, elites=10,
                 iterations=3, particles=5, hidden=200, num_layers=3,
-                weight_decays=(1e-4, 2.5e-4, 2.5e-4, 5e-4), epochs=5,
+                weight_decays=PETS_DECAYS_3X500, epochs=5,
                 online_episodes=15,
             ),
             "paper": Preset(
                 task_horizon=200, plan_horizon=25, population=400, elites=40,
                 iterations=5, particles=20, hidden=500, num_layers=3,
-                weight_decays=(1e-4, 2.5e-4, 2.5e-4, 5e-4), epochs=5,
+                weight_decays=PETS_DECAYS_3X500, epochs=5,
                 online_episodes=15,
             ),
         },

@@ -1,13 +1,11 @@
 """PETS HalfCheetah: gymnasium's half-cheetah model with the PETS observation and reward."""
 from __future__ import annotations
 
-import gymnasium as gym
 import numpy as np
 import torch
-from torchrl.envs import GymEnv
 
-from ._mujoco import PetsMujocoEnv, gymnasium_asset_path
-from .base import Preset, Task, register_task
+from ._mujoco import PetsMujocoEnv, gym_env_factory, gymnasium_asset_path
+from .base import DECAYS_3X200, PETS_DECAYS_4X200, Preset, Task, register_task
 
 ENV_ID = "torchrl_aui/PetsHalfCheetah-v0"
 CTRL_COST = 0.1
@@ -74,25 +72,18 @@ class PetsHalfCheetahEnv(PetsMujocoEnv):
         return next_obs[0] - CTRL_COST * np.sum(np.square(action))
 
 
-if ENV_ID not in gym.registry:
-    gym.register(ENV_ID, entry_point=PetsHalfCheetahEnv, max_episode_steps=1000)
+_make = gym_env_factory(ENV_ID, PetsHalfCheetahEnv, 1000)
 
 
-def _make(device="cpu", **kwargs):
-    return GymEnv(ENV_ID, device=device, **kwargs)
-
-
-WD4 = (2.5e-5, 5e-5, 7.5e-5, 1e-4)
-WD5 = (2.5e-5, 5e-5, 7.5e-5, 7.5e-5, 1e-4)
 CPU_PRESET = Preset(
     task_horizon=1000, plan_horizon=30, population=100, elites=10,
     iterations=3, particles=5, hidden=200, num_layers=3,
-    weight_decays=WD4, online_episodes=10,
+    weight_decays=DECAYS_3X200, online_episodes=10,
 )
 PAPER_PRESET = Preset(
     task_horizon=1000, plan_horizon=30, population=500, elites=50,
     iterations=5, particles=20, hidden=200, num_layers=4,
-    weight_decays=WD5, online_episodes=300,
+    weight_decays=PETS_DECAYS_4X200, online_episodes=300,
 )
 
 HALFCHEETAH = register_task(

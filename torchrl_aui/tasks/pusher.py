@@ -1,14 +1,12 @@
 """PETS Pusher: a 7-DOF arm in zero gravity pushing a cylinder to a fixed goal."""
 from __future__ import annotations
 
-import gymnasium as gym
 import mujoco
 import numpy as np
 import torch
-from torchrl.envs import GymEnv
 
-from ._mujoco import PetsMujocoEnv, gymnasium_asset_path
-from .base import Preset, Task, register_task
+from ._mujoco import PetsMujocoEnv, gym_env_factory, gymnasium_asset_path
+from .base import PETS_DECAYS_3X200, Preset, Task, register_task
 
 ENV_ID = "torchrl_aui/PetsPusher-v0"
 GOAL = (0.45, -0.05, -0.323)
@@ -91,15 +89,8 @@ class PetsPusherEnv(PetsMujocoEnv):
         return -cost
 
 
-if ENV_ID not in gym.registry:
-    gym.register(ENV_ID, entry_point=PetsPusherEnv, max_episode_steps=150)
+_make = gym_env_factory(ENV_ID, PetsPusherEnv, 150)
 
-
-def _make(device="cpu", **kwargs):
-    return GymEnv(ENV_ID, device=device, **kwargs)
-
-
-_WD = (2.5e-4, 5e-4, 5e-4, 7.5e-4)
 
 PUSHER = register_task(
     Task(
@@ -115,12 +106,12 @@ PUSHER = register_task(
             "cpu": Preset(
                 task_horizon=150, plan_horizon=25, population=100, elites=10,
                 iterations=3, particles=5, hidden=200, num_layers=3,
-                weight_decays=_WD, online_episodes=15,
+                weight_decays=PETS_DECAYS_3X200, online_episodes=15,
             ),
             "paper": Preset(
                 task_horizon=150, plan_horizon=25, population=500, elites=50,
                 iterations=5, particles=20, hidden=200, num_layers=3,
-                weight_decays=_WD, online_episodes=100,
+                weight_decays=PETS_DECAYS_3X200, online_episodes=100,
             ),
         },
     )

@@ -1,13 +1,11 @@
 """PETS Reacher3D: a 7-DOF arm in zero gravity reaching a re-sampled 3-D goal."""
 from __future__ import annotations
 
-import gymnasium as gym
 import numpy as np
 import torch
-from torchrl.envs import GymEnv
 
-from ._mujoco import PetsMujocoEnv
-from .base import Preset, Task, register_task
+from ._mujoco import PetsMujocoEnv, gym_env_factory
+from .base import DECAYS_3X200, PETS_DECAYS_4X200, Preset, Task, register_task
 
 ENV_ID = "torchrl_aui/PetsReacher3D-v0"
 TARGET_HOME = (0.55, 0.0, -0.15)
@@ -93,16 +91,8 @@ class PetsReacherEnv(PetsMujocoEnv):
         return -np.sum(np.square(dist)) - CTRL_COST * np.sum(np.square(action))
 
 
-if ENV_ID not in gym.registry:
-    gym.register(ENV_ID, entry_point=PetsReacherEnv, max_episode_steps=150)
+_make = gym_env_factory(ENV_ID, PetsReacherEnv, 150)
 
-
-def _make(device="cpu", **kwargs):
-    return GymEnv(ENV_ID, device=device, **kwargs)
-
-
-_WD4 = (2.5e-5, 5e-5, 7.5e-5, 1e-4)
-_WD5 = (2.5e-5, 5e-5, 7.5e-5, 7.5e-5, 1e-4)
 
 REACHER = register_task(
     Task(
@@ -118,12 +108,12 @@ REACHER = register_task(
             "cpu": Preset(
                 task_horizon=150, plan_horizon=25, population=100, elites=10,
                 iterations=3, particles=5, hidden=200, num_layers=3,
-                weight_decays=_WD4, online_episodes=15,
+                weight_decays=DECAYS_3X200, online_episodes=15,
             ),
             "paper": Preset(
                 task_horizon=150, plan_horizon=25, population=400, elites=40,
                 iterations=5, particles=20, hidden=200, num_layers=4,
-                weight_decays=_WD5, online_episodes=100,
+                weight_decays=PETS_DECAYS_4X200, online_episodes=100,
             ),
         },
     )
