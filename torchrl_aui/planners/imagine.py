@@ -120,9 +120,7 @@ def imagine(
         alive = torch.ones_like(done)
         alive[1:] = ~done[:-1].to(torch.uint8).cummax(0).values.bool()
         r = r * alive
-    total = r[0]
-    for t in range(1, H):
-        total = total + r[t]
+    total = r.sum(0)
     # [E, N, K, m] -> mean over members and particles
     returns = total.view(E, N, K, m).mean(dim=(0, 3))
     bad = ~torch.isfinite(returns)
