@@ -59,6 +59,8 @@ PAPER_CP = {
 }
 PAPER_COLUMNS = ("paper Rw", "paper RwSTD", "paper Rc", "paper RcPer", "paper i")
 
+PLANNER_FIELDS = {"plan_horizon", "population", "elites", "iterations", "alpha", "particles"}
+
 _WORKER: dict = {}
 
 
@@ -81,11 +83,22 @@ def calibrate_fsa(checkpoint: str, out: Path) -> Path:
     return path
 
 
-def run_episode(checkpoint: str, spec: str, seed: int, fsa_errors: str | None) -> dict:
+def parse_planner(text: str | None) -> dict:
+    """``"population=400,particles=20"`` -> planner overrides of the checkpoint's preset."""
+    if not text:
+        return {}
+    _, params = parse_gate_spec("planner:" + text)
+    unknown = set(params) - PLANNER_FIELDS
+    if unknown:
+        raise ValueError(f"--planner: unknown field(s) {sorted(unknown)}; known: {sorted(PLANNER_FIELDS)}")
+    return params
+
+
+def run_episode(checkpoint: str, spec: str, seed: int, fsa_errors: str | None, planner_cfg: dict) -> dict:
     """One episode of the gated planner; returns its record (reward, replans, i, errors by plan step)."""
     torch.set_num_threads(1)
     w = _load(checkpoint)
-    task, preset, model = w["task"], w["preset"], w["model"]
+    task, preset, model = w["task"], w["preset"].replace(**planner_cfg), w["model"]
     planner = make_planner(task, model, preset)
     gate = make_gate(spec)
     if isinstance(gate, FSA):
@@ -105,7 +118,7 @@ def run_episode(checkpoint: str, spec: str, seed: int, fsa_errors: str | None) -
     err_min = torch.full((H,), float("inf")).scatter_reduce_(0, step, err, "amin")
     runs = skip_runs(replanned)
     return {
-        "spec": spec, "label": gate_label(spec), "seed": seed,
+        "spec": spec, "label": gate_label(spec), "seed": seed, "planner": planner_cfg,
         "reward": float(td["next", "reward"].sum()), "steps": len(replanned), "replans": int(sum(replanned)),
         "i": sum(runs) / len(runs), "wall": wall,
         "plan_time": policy.counters["plan_time"], "gate_time": policy.counters["gate_time"],
@@ -202,7 +215,10 @@ def main(argv=None):
     p.add_argument("--seeds", type=int, default=10)
     p.add_argument("--workers", type=int, default=1)
     p.add_argument("--out", default="runs/exp1")
+    p.add_argument("--planner", default=None,
+                   help="planner sizes replacing the checkpoint preset's, e.g. population=400,iterations=5")
     args = p.parse_args(argv)
+    planner_cfg = parse_planner(args.planner)
     torch.set_num_threads(1)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -215,8 +231,12 @@ def main(argv=None):
         calibrate_fsa(args.checkpoint, out)
     log = out / "episodes.jsonl"
     records = [json.loads(line) for line in log.read_text().splitlines()] if log.exists() else []
+    mixed = {json.dumps(r.get("planner", {}), sort_keys=True) for r in records} - {json.dumps(planner_cfg, sort_keys=True)}
+    if mixed:
+        raise SystemExit(f"{log} holds episodes of another planner config ({', '.join(sorted(mixed))}); "
+                         f"use another --out for --planner {args.planner or '(preset)'}")
     done = {(r["spec"], r["seed"]) for r in records}
-    todo = [(args.checkpoint, s, seed, str(fsa_path)) for s in specs for seed in range(args.seeds)
+    todo = [(args.checkpoint, s, seed, str(fsa_path), planner_cfg) for s in specs for seed in range(args.seeds)
             if (s, seed) not in done]
     with open(log, "a") as f, tqdm(total=len(todo), desc="exp1 episodes") as bar:
         if args.workers > 1:
