@@ -317,6 +317,19 @@ def test_calibrate_cb_to_a_rate():
     assert result.threshold == next(t for t, r in result.history if r == result.rate)
 
 
+def test_calibrate_reseeds_every_run():
+    planner = tiny_planner(horizon=10)
+
+    def calibrate(seed):
+        return calibrate_threshold(ToyEnv(noise=(0.05, 0.05), lengths=(1000, 1000)), planner,
+                                   CB, 0.5, initial=1.0, steps=30, iterations=3, tol=0.0, seed=seed).history
+
+    first = calibrate(7)
+    torch.rand(100)  # the global generator moves on; the seeded runs must not notice
+    assert calibrate(7) == first
+    assert calibrate(None) != calibrate(None)
+
+
 def test_calibrate_bad_input():
     with pytest.raises(ValueError, match="target_rate"):
         calibrate_threshold(ToyEnv(), tiny_planner(), CB, 0.0, initial=1.0)

@@ -84,8 +84,11 @@ def _secant(history: list[tuple[float, float]], target: float, proposal: float) 
     return float(t_b * math.exp(max(min(step, math.log(4.0)), -math.log(4.0))))
 
 
-def _run(env: EnvBase, policy, steps: int, episodes: int, gate: ReplanGate) -> TensorDictBase:
+def _run(env: EnvBase, policy, steps: int, episodes: int, gate: ReplanGate, seed: int | None) -> TensorDictBase:
     keys = gate.keys
+    if seed is not None:
+        env.set_seed(seed)
+        torch.manual_seed(seed)
     out = []
     for _ in range(episodes):
         td = env.rollout(steps, policy=policy, break_when_any_done=True)
@@ -105,6 +108,7 @@ def calibrate_threshold(
     episodes: int = 1,
     iterations: int = 5,
     tol: float = 0.02,
+    seed: int | None = 0,
 ) -> CalibrationResult:
     """Finds the threshold of ``gate_factory(threshold)`` that replans ``target_rate`` of the steps.
 
@@ -116,7 +120,11 @@ def calibrate_threshold(
     :meth:`~torchrl_aui.gates.ReplanGate.threshold_from_score`. Since
     skipping more lets scores grow (plans age), it reruns with the new value
     until the achieved rate is within ``tol`` of the target or ``iterations``
-    runs are spent; once a value too strict and one too loose are known, a
+    runs are spent. Every run reseeds ``env`` and torch with ``seed``, so
+    all thresholds are tried on the same initial states: the rates of two
+    runs then differ by the threshold alone, not by which episodes were
+    drawn (a gate whose rate varies a lot between episodes, such as BICHO,
+    otherwise sends the search back and forth); once a value too strict and one too loose are known, a
     proposal outside them is replaced by their midpoint. The best run is
     returned. Rates count every step, so the forced replans after resets and
     used-up plans bound what can be reached (at least ``1 / H``).
@@ -133,6 +141,8 @@ def calibrate_threshold(
         episodes: rollouts per iteration.
         iterations: maximum number of runs.
         tol: accepted distance between achieved and target rate.
+        seed: the seed of every run's episodes; ``None`` lets the runs draw
+            new episodes from the env's and torch's current generators.
 
     Returns:
         A :class:`CalibrationResult`.
@@ -169,7 +179,7 @@ def calibrate_threshold(
         if it:
             gate = gate_factory(threshold)
             policy = GatedPlanner(planner, gate)
-        data = _run(env, policy, steps, episodes, gate)
+        data = _run(env, policy, steps, episodes, gate, seed)
         replan = data.get(gate.keys["replan"]).reshape(-1)
         score = data.get(gate.keys["score"]).reshape(-1).float()
         total = replan.numel()

@@ -1,0 +1,60 @@
+"""The example scripts run end to end on the tiny task (CleanRL-style smoke tests)."""
+import importlib.util
+import json
+from pathlib import Path
+
+import pytest
+
+from torchrl_aui.training import train
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def load_example(name):
+    spec = importlib.util.spec_from_file_location(name, ROOT / "examples" / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+@pytest.fixture(scope="module")
+def checkpoint(tmp_path_factory):
+    out = tmp_path_factory.mktemp("pretrained")
+    train("test_point1d", "cpu", out_dir=out, episodes=1, seed=0, progress=False, logger=None)
+    return str(out / "checkpoint.pt")
+
+
+def test_exp1_sweep_tables_and_resume(checkpoint, tmp_path):
+    exp1 = load_example("exp1")
+    args = ["--checkpoint", checkpoint, "--seeds", "2", "--out", str(tmp_path),
+            "--gates", "baseline", "nskip:n=2", "fut:beta=1,lookahead=2", "fsa:c=0.9"]
+    exp1.main(args)
+    records = [json.loads(line) for line in (tmp_path / "episodes.jsonl").read_text().splitlines()]
+    assert sorted((r["label"], r["seed"]) for r in records) == sorted(
+        (label, seed) for label in ("Baseline", "NSKIP2", "FUT02β1", "FSA0.90") for seed in (0, 1))
+    by_label = {r["label"]: r for r in records}
+    assert by_label["Baseline"]["replans"] == 30 and by_label["NSKIP2"]["replans"] == 10
+    assert 1 <= by_label["FUT02β1"]["replans"] <= 30 and by_label["FUT02β1"]["gate_model_rows"] > 0
+    table = (tmp_path / "table.md").read_text().splitlines()
+    assert len(table) == 2 + 4 and table[2].startswith("| Baseline | 2 | ")
+    assert (tmp_path / "reward_vs_replanning.png").stat().st_size > 0
+    assert (tmp_path / "trajectory_quality.png").stat().st_size > 0
+
+    exp1.main(args)  # everything is done: nothing is rerun
+    assert len((tmp_path / "episodes.jsonl").read_text().splitlines()) == 8
+    with pytest.raises(SystemExit, match="another planner config"):
+        exp1.main([*args, "--planner", "population=12,elites=3"])
+    with pytest.raises(ValueError, match="unknown field"):
+        exp1.main([*args, "--planner", "hidden=3"])
+
+
+def test_calibrate_nskip_and_resume(checkpoint, tmp_path):
+    calibrate = load_example("calibrate")
+    args = ["--checkpoint", checkpoint, "--gates", "nskip", "--targets", "0.5", "--episodes", "1",
+            "--iterations", "3", "--check-seeds", "2", "--out", str(tmp_path)]
+    calibrate.main(args)
+    (row,) = json.loads((tmp_path / "calibration.json").read_text())
+    assert row["threshold"] == 1 and row["check_rates"] == [0.5, 0.5] and row["within_5pp"]
+    assert "| NSKIP1 | 0.50 | 1 | 0.500 | 0.500 | yes |" in (tmp_path / "calibration.md").read_text()
+    calibrate.main(args)
+    assert len((tmp_path / "calibration.jsonl").read_text().splitlines()) == 1
