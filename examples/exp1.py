@@ -33,31 +33,7 @@ from torchrl_aui.tasks import make_env
 from torchrl_aui.training import load_pretrained
 from torchrl_aui import keys as K
 
-CARTPOLE_SWEEP = (
-    ["baseline"] + [f"nskip:n={n}" for n in (1, 2, 3, 5, 7, 9)]
-    + [f"fsa:c={c}" for c in (0.5, 0.9, 0.99)]
-    + [f"cb:c={c}" for c in (0.5, 1.0, 1.75)]
-    + [f"fut:beta={b},lookahead=1" for b in (0.15, 0.8, 2, 4, 16)]
-    + [f"bicho:beta={b},lookahead=10" for b in (1, 4, 16, 64)]
-)
-
-# Appendix table "CP" of the paper (pre-trained dynamics, PETS full size, 10 runs).
-PAPER_CP = {
-    "Baseline": (178.83, 0.41, 200.00, 1.00, 0.00), "NSKIP1": (178.20, 0.84, 100.00, 0.50, 0.99),
-    "NSKIP2": (177.47, 0.90, 67.00, 0.34, 1.97), "NSKIP3": (175.91, 2.72, 50.00, 0.25, 2.94),
-    "NSKIP5": (174.26, 4.74, 34.00, 0.17, 4.85), "NSKIP7": (163.60, 4.70, 25.00, 0.12, 6.72),
-    "NSKIP9": (129.26, 35.15, 20.00, 0.10, 8.55), "FSA0.25": (178.87, 0.66, 154.60, 0.77, 1.10),
-    "FSA0.50": (179.00, 0.57, 130.50, 0.65, 1.25), "FSA0.99": (172.57, 5.24, 27.60, 0.14, 6.23),
-    "CB0.50": (178.30, 1.14, 76.50, 0.38, 2.77), "CB1.00": (114.16, 34.08, 25.80, 0.13, 9.27),
-    "CB1.75": (74.17, 26.98, 15.80, 0.08, 14.43), "FUT01β0.05": (178.61, 0.64, 167.30, 0.84, 0.97),
-    "FUT01β0.15": (178.45, 0.54, 104.80, 0.52, 1.04), "FUT01β0.8": (177.08, 0.81, 67.50, 0.34, 1.95),
-    "FUT01β2": (177.19, 0.75, 50.80, 0.25, 2.91), "FUT01β4": (175.47, 4.03, 40.00, 0.20, 3.94),
-    "FUT01β64": (82.46, 34.04, 16.40, 0.08, 10.92), "BICHO10β0.2": (178.81, 0.55, 156.30, 0.78, 0.98),
-    "BICHO10β32": (177.71, 0.89, 83.90, 0.42, 1.70), "BICHO10β128": (177.78, 0.50, 44.40, 0.22, 3.79),
-    "BICHO20β1": (177.60, 0.73, 40.20, 0.20, 4.07), "BICHO20β8": (177.02, 0.83, 26.00, 0.13, 6.48),
-    "BICHO20β64": (172.28, 7.54, 18.30, 0.09, 9.70),
-}
-PAPER_COLUMNS = ("paper Rw", "paper RwSTD", "paper Rc", "paper RcPer", "paper i")
+from paper_tables import PAPER, PAPER_COLUMNS, SWEEPS  # examples/paper_tables.py
 
 PLANNER_FIELDS = {"plan_horizon", "population", "elites", "iterations", "alpha", "particles"}
 
@@ -211,7 +187,8 @@ def plot(records: list[dict], rows: list[dict], out: Path, H: int, title: str):
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--checkpoint", required=True)
-    p.add_argument("--gates", nargs="+", default=None, help="gate specs (default: the Cartpole sweep)")
+    p.add_argument("--gates", nargs="+", default=None,
+                   help="gate specs (default: the task's sweep in paper_tables.SWEEPS)")
     p.add_argument("--seeds", type=int, default=10)
     p.add_argument("--workers", type=int, default=1)
     p.add_argument("--out", default="runs/exp1")
@@ -222,10 +199,12 @@ def main(argv=None):
     torch.set_num_threads(1)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    specs = args.gates or CARTPOLE_SWEEP
+    w = _load(args.checkpoint)
+    specs = args.gates or SWEEPS.get(w["task"].name)
+    if not specs:
+        raise SystemExit(f"no default sweep for task {w['task'].name!r}: pass --gates")
     for s in specs:
         make_gate(s)  # fail early on a bad spec
-    w = _load(args.checkpoint)
     fsa_path = out / "fsa_calibration.pt"
     if any(parse_gate_spec(s)[0] == "fsa" for s in specs) and not fsa_path.exists():
         calibrate_fsa(args.checkpoint, out)
@@ -253,7 +232,7 @@ def main(argv=None):
         if pool is not None:
             pool.close()
             pool.join()
-    rows = write_tables(records, specs, out, PAPER_CP if w["task"].name == "pets_cartpole" else {})
+    rows = write_tables(records, specs, out, PAPER.get(w["task"].name, {}))
     plot(records, rows, out, w["preset"].plan_horizon, f"Experiment I, {w['task'].name}")
     print((out / "table.md").read_text())
 

@@ -10,6 +10,11 @@ from torchrl_aui.training import train
 ROOT = Path(__file__).resolve().parents[1]
 
 
+@pytest.fixture(autouse=True)
+def _examples_on_path(monkeypatch):
+    monkeypatch.syspath_prepend(str(ROOT / "examples"))  # as when a script is run from its folder
+
+
 def load_example(name):
     spec = importlib.util.spec_from_file_location(name, ROOT / "examples" / f"{name}.py")
     module = importlib.util.module_from_spec(spec)
@@ -46,6 +51,22 @@ def test_exp1_sweep_tables_and_resume(checkpoint, tmp_path):
         exp1.main([*args, "--planner", "population=12,elites=3"])
     with pytest.raises(ValueError, match="unknown field"):
         exp1.main([*args, "--planner", "hidden=3"])
+    with pytest.raises(SystemExit, match="no default sweep"):
+        exp1.main(["--checkpoint", checkpoint, "--out", str(tmp_path / "default")])
+
+
+def test_paper_tables_use_our_labels():
+    from paper_tables import PAPER, SWEEPS
+
+    from torchrl_aui.gates.registry import gate_label, make_gate
+
+    for task, sweep in SWEEPS.items():
+        labels = [gate_label(s) for s in sweep]
+        assert len(set(labels)) == len(labels)
+        for s in sweep:
+            make_gate(s)
+        matched = set(labels) & set(PAPER[task])
+        assert {"Baseline", "NSKIP1", "NSKIP3"} <= matched, task
 
 
 def test_calibrate_nskip_and_resume(checkpoint, tmp_path):
