@@ -37,8 +37,9 @@ def test_exp1_sweep_tables_and_resume(checkpoint, tmp_path):
     records = [json.loads(line) for line in (tmp_path / "episodes.jsonl").read_text().splitlines()]
     assert sorted((r["label"], r["seed"]) for r in records) == sorted(
         (label, seed) for label in ("Baseline", "NSKIP2", "FUT02β1", "FSA0.90") for seed in (0, 1))
+    assert all(len(r["replanned"]) == r["steps"] and r["replanned"].count("1") == r["replans"] for r in records)
     by_label = {r["label"]: r for r in records}
-    assert by_label["Baseline"]["replans"] == 30 and by_label["NSKIP2"]["replans"] == 10
+    assert by_label["Baseline"]["replans"] == 30 and by_label["NSKIP2"]["replanned"] == "100" * 10
     assert 1 <= by_label["FUT02β1"]["replans"] <= 30 and by_label["FUT02β1"]["gate_model_rows"] > 0
     table = (tmp_path / "table.md").read_text().splitlines()
     assert len(table) == 2 + 4 and table[2].startswith("| Baseline | 2 | ")
