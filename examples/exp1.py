@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import multiprocessing as mp
 import re
 import time
@@ -87,6 +88,7 @@ def run_episode(checkpoint: str, spec: str, seed: int, fsa_errors: str | None, p
     td = env.rollout(preset.task_horizon, policy=policy, break_when_any_done=True)
     wall = time.perf_counter() - start
     replanned = td[K.GATE_REPLAN].reshape(-1).tolist()
+    scores = [None if not math.isfinite(x) else float(f"{x:.4g}") for x in td[K.GATE_SCORE].reshape(-1).tolist()]
     err, step = prediction_errors(td)
     H = preset.plan_horizon
     err_sum = torch.zeros(H).index_add_(0, step, err)
@@ -99,7 +101,7 @@ def run_episode(checkpoint: str, spec: str, seed: int, fsa_errors: str | None, p
         "i": sum(runs) / len(runs), "wall": wall,
         "plan_time": policy.counters["plan_time"], "gate_time": policy.counters["gate_time"],
         "gate_model_rows": policy.counters["gate_model_rows"], "plan_model_rows": policy.counters["plan_model_rows"],
-        "replanned": "".join("1" if x else "0" for x in replanned),
+        "replanned": "".join("1" if x else "0" for x in replanned), "score": scores,
         "err_sum": err_sum.tolist(), "err_cnt": err_cnt.tolist(),
         "err_min": [x if x != float("inf") else None for x in err_min.tolist()],
     }
@@ -183,6 +185,37 @@ def plot(records: list[dict], rows: list[dict], out: Path, H: int, title: str):
     fig.tight_layout()
     fig.savefig(out / "trajectory_quality.png", dpi=120)
     plt.close(fig)
+
+    scored = [r for r in records if r.get("score") and not r["label"].startswith(("NSKIP", "Baseline"))]
+    if scored:
+        fig, ax = plt.subplots(figsize=(6.5, 4))
+        for label in dict.fromkeys(r["label"] for r in scored):
+            by_age = defaultdict(list)
+            for r in (r for r in scored if r["label"] == label):
+                for age, score in zip(_ages(r["replanned"]), r["score"]):
+                    if score is not None and age > 0:
+                        by_age[age].append(score)
+            ages = sorted(a for a in by_age if len(by_age[a]) >= 5)
+            if ages:
+                ax.plot(ages, [sum(by_age[a]) / len(by_age[a]) for a in ages], marker=".", label=label)
+        ax.set_yscale("symlog", linthresh=1e-3)
+        ax.set_xlabel("steps since the last replan (plan age)")
+        ax.set_ylabel("mean gate score")
+        ax.set_title("gate score against plan age (ages seen ≥ 5 times)")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+        fig.tight_layout()
+        fig.savefig(out / "gate_scores.png", dpi=120)
+        plt.close(fig)
+
+
+def _ages(replanned: str) -> list[int]:
+    """Steps since the last replan at every step of an episode (0 where it replanned)."""
+    ages, age = [], 0
+    for flag in replanned:
+        age = 0 if flag == "1" else age + 1
+        ages.append(age)
+    return ages
 
 
 def main(argv=None):
