@@ -199,9 +199,9 @@ def plot(records: list[dict], rows: list[dict], out: Path, H: int, title: str):
             if ages:
                 ax.plot(ages, [sum(by_age[a]) / len(by_age[a]) for a in ages], marker=".", label=label)
         ax.set_yscale("symlog", linthresh=1e-3)
-        ax.set_xlabel("steps since the last replan (plan age)")
+        ax.set_xlabel("age of the judged plan [steps since it was made]")
         ax.set_ylabel("mean gate score")
-        ax.set_title("gate score against plan age (ages seen ≥ 5 times)")
+        ax.set_title("gate score against plan age (ages seen ≥ 5 times; replans included)")
         ax.grid(alpha=0.3)
         ax.legend(fontsize=7)
         fig.tight_layout()
@@ -210,11 +210,15 @@ def plot(records: list[dict], rows: list[dict], out: Path, H: int, title: str):
 
 
 def _ages(replanned: str) -> list[int]:
-    """Steps since the last replan at every step of an episode (0 where it replanned)."""
-    ages, age = [], 0
+    """At every step, the age of the plan the gate judged: steps since that plan was made.
+
+    A replan step gets the age of the plan it dropped; step 0 (no plan yet) gets 0.
+    """
+    ages, age = [], None
     for flag in replanned:
-        age = 0 if flag == "1" else age + 1
-        ages.append(age)
+        judged = 0 if age is None else age + 1
+        ages.append(judged)
+        age = 0 if flag == "1" else judged
     return ages
 
 

@@ -46,7 +46,7 @@ def test_exp1_sweep_tables_and_resume(checkpoint, tmp_path):
     assert (tmp_path / "reward_vs_replanning.png").stat().st_size > 0
     assert (tmp_path / "trajectory_quality.png").stat().st_size > 0
     assert (tmp_path / "gate_scores.png").stat().st_size > 0
-    assert exp1._ages("1001010") == [0, 1, 2, 0, 1, 0, 1]
+    assert exp1._ages("1001010") == [0, 1, 2, 3, 1, 2, 1]
     fut = next(r for r in records if r["label"] == "FUT02β1")
     assert all(c == "1" for c, s in zip(fut["replanned"], fut["score"]) if s is None)  # no score: forced replan
     assert sum(s is not None for s in fut["score"]) >= 15
