@@ -195,10 +195,11 @@ def plot(records: list[dict], rows: list[dict], out: Path, H: int, title: str):
                 for age, score in zip(_ages(r["replanned"]), r["score"]):
                     if score is not None and age > 0:
                         by_age[age].append(score)
-            ages = sorted(a for a in by_age if len(by_age[a]) >= 5)
+            mean = {a: sum(v) / len(v) for a, v in by_age.items() if len(v) >= 5}
+            ages = sorted(a for a, m in mean.items() if m > 0)
             if ages:
-                ax.plot(ages, [sum(by_age[a]) / len(by_age[a]) for a in ages], marker=".", label=label)
-        ax.set_yscale("symlog", linthresh=1e-3)
+                ax.plot(ages, [mean[a] for a in ages], marker=".", label=label)
+        ax.set_yscale("log")
         ax.set_xlabel("age of the judged plan [steps since it was made]")
         ax.set_ylabel("mean gate score")
         ax.set_title("gate score against plan age (ages seen ≥ 5 times; replans included)")
