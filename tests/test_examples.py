@@ -85,3 +85,15 @@ def test_calibrate_nskip_and_resume(checkpoint, tmp_path):
     assert "| NSKIP1 | 0.50 | 1 | 0.500 | 0.500 | yes |" in (tmp_path / "calibration.md").read_text()
     calibrate.main(args)
     assert len((tmp_path / "calibration.jsonl").read_text().splitlines()) == 1
+
+
+def test_fut_kl_terms_covers_every_plan_age(checkpoint, capsys):
+    spec = importlib.util.spec_from_file_location("fut_kl_terms", ROOT / "benchmarks" / "fut_kl_terms.py")
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    bench.main(["--checkpoint", checkpoint, "--seeds", "1"])
+    rows = [line.split("|")[1:-1] for line in capsys.readouterr().out.splitlines()[2:]]
+    assert [int(r[0]) for r in rows] == list(range(1, 8))  # plan horizon 8: ages 1..7
+    for _, var_term, mean_term, kl, _ in rows:
+        assert float(var_term) >= 0 and float(mean_term) >= 0  # log x + 1/x - 1 >= 0
+        assert abs(float(var_term) + float(mean_term) - float(kl)) <= 0.011

@@ -1,0 +1,70 @@
+"""How much of FUT's score is plan age? Splits its KL into a variance and a mean term.
+
+    python benchmarks/fut_kl_terms.py --checkpoint runs/learning_cartpole/seed0/checkpoint.pt --seeds 3
+
+For diagonal Gaussians ``KL(p' || p*)`` per dimension is
+``0.5 (log(var*/var') + var'/var* - 1)`` (the variance term: how much wider
+the plan's prediction is than the re-projection) plus
+``0.5 (mu' - mu*)^2 / var*`` (the mean term: how far the re-projection moved).
+A FUT gate with a threshold it never reaches keeps every plan until it is
+used up, so every plan step (age) 1..H-1 is judged; this prints the mean of
+both terms at each age, summed over state dimensions (look-ahead 1).
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+from collections import defaultdict
+from pathlib import Path
+
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "examples"))
+from exp1 import parse_planner  # noqa: E402
+
+from torchrl_aui.factory import make_planner  # noqa: E402
+from torchrl_aui.gated import GatedPlanner  # noqa: E402
+from torchrl_aui.gates import FUT  # noqa: E402
+from torchrl_aui.tasks import make_env  # noqa: E402
+from torchrl_aui.training import load_pretrained  # noqa: E402
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--checkpoint", required=True)
+    p.add_argument("--seeds", type=int, default=3)
+    p.add_argument("--planner", default=None, help="planner overrides, as for examples/exp1.py")
+    args = p.parse_args(argv)
+    torch.set_num_threads(1)
+    task, preset, model, _ = load_pretrained(args.checkpoint)
+    preset = preset.replace(**parse_planner(args.planner))
+    gate = FUT(beta=float("inf"), lookahead=1)
+    sums = defaultdict(lambda: torch.zeros(3))
+    distributions = gate.distributions
+
+    def recording(td, im, ref):
+        out = distributions(td, im, ref)
+        p_loc, p_var, q_loc, q_scale = out
+        q_var, p_var = q_scale.square() + gate.var_floor, p_var + gate.var_floor
+        var_term = 0.5 * (torch.log(q_var / p_var) + p_var / q_var - 1).sum(-1)[:, 0]
+        mean_term = 0.5 * ((p_loc - q_loc).square() / q_var).sum(-1)[:, 0]
+        for age, v, m in zip(ref[:, 0].tolist(), var_term.tolist(), mean_term.tolist()):
+            sums[age] += torch.tensor([v, m, 1.0])
+        return out
+
+    gate.distributions = recording
+    policy = GatedPlanner(make_planner(task, model, preset), gate)
+    for seed in range(args.seeds):
+        env = policy.prepare_env(make_env(task))
+        env.set_seed(20_000 + seed)
+        torch.manual_seed(seed)
+        env.rollout(preset.task_horizon, policy=policy)
+    print("| plan age | variance term | mean term | KL | variance share |")
+    print("|---|---|---|---|---|")
+    for age in sorted(sums):
+        v, m, n = (sums[age] / sums[age][2]).tolist()[:2] + [int(sums[age][2])]
+        print(f"| {age} | {v:.2f} | {m:.2f} | {v + m:.2f} | {v / (v + m):.0%} |")
+
+
+if __name__ == "__main__":
+    main()
