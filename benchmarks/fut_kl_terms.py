@@ -8,7 +8,8 @@ the plan's prediction is than the re-projection) plus
 ``0.5 (mu' - mu*)^2 / var*`` (the mean term: how far the re-projection moved).
 A FUT gate with a threshold it never reaches keeps every plan until it is
 used up, so every plan step (age) 1..H-1 is judged; this prints the mean of
-both terms at each age, summed over state dimensions (look-ahead 1).
+both terms at each age (and their median: a few large deviations dominate the
+mean), summed over state dimensions (look-ahead 1).
 """
 from __future__ import annotations
 
@@ -39,7 +40,7 @@ def main(argv=None):
     task, preset, model, _ = load_pretrained(args.checkpoint)
     preset = preset.replace(**parse_planner(args.planner))
     gate = FUT(beta=float("inf"), lookahead=1)
-    sums = defaultdict(lambda: torch.zeros(3))
+    terms = defaultdict(list)
     distributions = gate.distributions
 
     def recording(td, im, ref):
@@ -49,7 +50,7 @@ def main(argv=None):
         var_term = 0.5 * (torch.log(q_var / p_var) + p_var / q_var - 1).sum(-1)[:, 0]
         mean_term = 0.5 * ((p_loc - q_loc).square() / q_var).sum(-1)[:, 0]
         for age, v, m in zip(ref[:, 0].tolist(), var_term.tolist(), mean_term.tolist()):
-            sums[age] += torch.tensor([v, m, 1.0])
+            terms[age].append((v, m))
         return out
 
     gate.distributions = recording
@@ -59,11 +60,15 @@ def main(argv=None):
         env.set_seed(20_000 + seed)
         torch.manual_seed(seed)
         env.rollout(preset.task_horizon, policy=policy)
-    print("| plan age | variance term | mean term | KL | variance share |")
-    print("|---|---|---|---|---|")
-    for age in sorted(sums):
-        v, m, n = (sums[age] / sums[age][2]).tolist()[:2] + [int(sums[age][2])]
-        print(f"| {age} | {v:.2f} | {m:.2f} | {v + m:.2f} | {v / (v + m):.0%} |")
+    print("| plan age | steps | variance term: mean (median) | mean term: mean (median) | KL: mean (median) | "
+          "variance share of the mean KL |")
+    print("|---|---|---|---|---|---|")
+    for age in sorted(terms):
+        t = torch.tensor(terms[age])
+        v, m = t.mean(0).tolist()
+        mv, mm = t.median(0).values.tolist()
+        print(f"| {age} | {len(t)} | {v:.2f} ({mv:.2f}) | {m:.2f} ({mm:.2f}) | {v + m:.2f} ({float(t.sum(1).median()):.2f}) | "
+              f"{v / (v + m):.0%} |")
 
 
 if __name__ == "__main__":

@@ -94,6 +94,8 @@ def test_fut_kl_terms_covers_every_plan_age(checkpoint, capsys):
     bench.main(["--checkpoint", checkpoint, "--seeds", "1"])
     rows = [line.split("|")[1:-1] for line in capsys.readouterr().out.splitlines()[2:]]
     assert [int(r[0]) for r in rows] == list(range(1, 8))  # plan horizon 8: ages 1..7
-    for _, var_term, mean_term, kl, _ in rows:
-        assert float(var_term) >= 0 and float(mean_term) >= 0  # log x + 1/x - 1 >= 0
-        assert abs(float(var_term) + float(mean_term) - float(kl)) <= 0.011
+    for _, steps, var_term, mean_term, kl, _ in rows:
+        (v, mv), (m, mm), (k, _) = (map(float, c.replace("(", " ").replace(")", " ").split())
+                                    for c in (var_term, mean_term, kl))
+        assert int(steps) >= 1 and min(v, mv, m, mm) >= 0  # log x + 1/x - 1 >= 0
+        assert abs(v + m - k) <= 0.011
