@@ -272,7 +272,8 @@ def main(argv=None):
             pool.close()
             pool.join()
     rows = write_tables(records, specs, out, PAPER.get(w["task"].name, {}))
-    plot(records, rows, out, w["preset"].plan_horizon, f"Experiment I, {w['task'].name}")
+    sizes = ", ".join(f"{k} {v}" for k, v in planner_cfg.items()) or "preset planner"
+    plot(records, rows, out, w["preset"].plan_horizon, f"Experiment I, {w['task'].name} ({sizes})")
     print((out / "table.md").read_text())
 
 
