@@ -23,7 +23,7 @@ from torchrl_aui.tasks.reacher import PetsReacherEnv, reacher_fk
 
 torch.set_num_threads(1)
 
-TASKS = list_tasks()
+TASKS = [t for t in list_tasks() if not t.startswith("test_")]  # the library's, not the tiny test task of conftest
 PETS_PAPER = {
     "pets_cartpole": dict(population=400, elites=40, num_layers=3, hidden=500),
     "pets_reacher": dict(population=400, elites=40, num_layers=4, hidden=200,
