@@ -1,4 +1,4 @@
-"""The paper's Experiment I rows (appendix tables CP, RE, PU; PETS at full size, 10 runs).
+"""The paper's Experiment I rows (appendix tables CP, RE, PU, HC; PETS at full size, 10 runs).
 
 Each row is ``(Rw, RwSTD, Rc, RcPer, i mean)``, keyed by our :func:`gate_label`
 spelling of the paper's method name. Only rows whose settings the sweeps below
@@ -50,7 +50,16 @@ PAPER_PU = {
     "BICHO10β32": (-89.359, 11.471, 13.2, 0.088, 9.805),
 }
 
-PAPER = {"pets_cartpole": PAPER_CP, "pets_reacher": PAPER_RE, "pets_pusher": PAPER_PU}
+PAPER_HC = {
+    "Baseline": (12764.668, 2849.853, 1000.0, 1.000, 0.000), "NSKIP1": (9247.623, 2179.981, 500.0, 0.500, 0.998),
+    "NSKIP2": (6118.676, 3011.780, 334.0, 0.334, 1.994), "NSKIP3": (1443.533, 357.099, 250.0, 0.250, 2.988),
+    "NSKIP5": (750.226, 36.873, 167.0, 0.167, 4.970), "FUT01β0.1": (10127.721, 2911.831, 595.1, 0.595, 1.021),
+    "FUT01β2": (1973.394, 1416.910, 237.5, 0.237, 3.208), "BICHO05β0.2": (11637.706, 3778.409, 662.3, 0.662, 0.998),
+    "BICHO05β0.8": (8218.947, 2584.988, 535.4, 0.535, 1.031), "BICHO05β4": (5302.087, 3623.648, 404.7, 0.405, 1.517),
+}
+
+PAPER = {"pets_cartpole": PAPER_CP, "pets_reacher": PAPER_RE, "pets_pusher": PAPER_PU,
+         "pets_halfcheetah": PAPER_HC}
 
 _NSKIP = ["baseline"] + [f"nskip:n={n}" for n in (1, 3, 5, 9)]
 
@@ -71,5 +80,10 @@ SWEEPS = {
         _NSKIP + ["fsa:c=0.5", "fsa:c=0.9", "cb:c=1.0"]
         + [f"fut:beta={b},lookahead=1" for b in (0.4, 2, 4, 16, 64)]
         + [f"bicho:beta={b},lookahead=10" for b in (0.5, 2, 8, 32)]
+    ),
+    "pets_halfcheetah": (  # 1000-step episodes: a short sweep
+        ["baseline", "nskip:n=1", "nskip:n=3"]
+        + [f"fut:beta={b},lookahead=1" for b in (0.1, 2)]
+        + [f"bicho:beta={b},lookahead=5" for b in (0.2, 4)]
     ),
 }
