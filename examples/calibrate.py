@@ -41,9 +41,13 @@ def calibrate_one(checkpoint: str, spec: str, target: float, episodes: int, iter
     def factory(value):
         return make_gate((name, {**params, thr_name: value}))
 
+    def report(threshold, rate):
+        print(f"{spec} target {target:.2f}: {thr_name} {threshold:.4g} -> rate {rate:.3f} "
+              f"on {episodes} episodes", flush=True)
+
     res = calibrate_threshold(make_env(task), planner, factory, target, initial=INITIAL[name],
                               steps=preset.task_horizon, episodes=episodes, iterations=iterations,
-                              tol=0.02, seed=0)
+                              tol=0.02, seed=0, on_run=report)
     policy = GatedPlanner(planner, factory(res.threshold))
     rates, rewards = [], []
     for seed in range(check_seeds):
@@ -100,14 +104,18 @@ def main(argv=None):
     if pool:
         pool.close()
         pool.join()
-    order = {(s, t): i for i, (s, t) in enumerate((s, t) for s in args.gates for t in args.targets)}
-    results.sort(key=lambda r: order.get((r["spec"], r["target"]), len(order)))
+    results.sort(key=lambda r: (r["spec"], -r["target"]))
     (out / "calibration.json").write_text(json.dumps(results, indent=2))
-    lines = ["| gate | target | threshold | rate (calibration) | rate (check seeds) | within ±5 pp | check reward |",
-             "|---|---|---|---|---|---|---|"]
+    lines = ["| gate | target | threshold | episodes (calibration / check) | rate (calibration) | "
+             "rate (check seeds) | s.e. | per-episode range | within ±5 pp | check reward |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
     for r in results:
-        lines.append(f"| {r['gate']} | {r['target']:.2f} | {r['threshold']:.4g} | {r['calibration_rate']:.3f} | "
-                     f"{r['check_rate']:.3f} | {'yes' if r['within_5pp'] else 'no'} | "
+        rates = torch.tensor(r["check_rates"], dtype=torch.float64)
+        se = float(rates.std() / len(rates) ** 0.5) if len(rates) > 1 else float("nan")
+        lines.append(f"| {r['gate']} | {r['target']:.2f} | {r['threshold']:.4g} | "
+                     f"{r['calibration_episodes']} / {len(rates)} | {r['calibration_rate']:.3f} | "
+                     f"{r['check_rate']:.3f} | {se:.3f} | {rates.min():.2f}-{rates.max():.2f} | "
+                     f"{'yes' if r['within_5pp'] else 'no'} | "
                      f"{sum(r['check_rewards']) / len(r['check_rewards']):.1f} |")
     (out / "calibration.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))

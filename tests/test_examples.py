@@ -82,7 +82,7 @@ def test_calibrate_nskip_and_resume(checkpoint, tmp_path):
     calibrate.main(args)
     (row,) = json.loads((tmp_path / "calibration.json").read_text())
     assert row["threshold"] == 1 and row["check_rates"] == [0.5, 0.5] and row["within_5pp"]
-    assert "| NSKIP1 | 0.50 | 1 | 0.500 | 0.500 | yes |" in (tmp_path / "calibration.md").read_text()
+    assert "| NSKIP1 | 0.50 | 1 | 1 / 2 | 0.500 | 0.500 | 0.000 | 0.50-0.50 | yes |" in (tmp_path / "calibration.md").read_text()
     calibrate.main(args)
     assert len((tmp_path / "calibration.jsonl").read_text().splitlines()) == 1
 

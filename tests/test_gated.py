@@ -297,10 +297,13 @@ def test_planner_without_distributions():
 
 # ------------------------------------------------------------- calibration
 def test_calibrate_nskip_to_a_rate():
+    runs = []
     result = calibrate_threshold(ToyEnv(noise=(0.1, 0.1), lengths=(1000, 1000)), tiny_planner(horizon=8),
-                                 lambda n: NSkip(int(n)), 0.25, initial=0, steps=24, iterations=6, tol=0.0)
+                                 lambda n: NSkip(int(n)), 0.25, initial=0, steps=24, iterations=6, tol=0.0,
+                                 on_run=lambda t, r: runs.append((t, r)))
     assert result.threshold == 3 and result.rate == pytest.approx(0.25)
     assert result.history[0] == (0, 1.0)
+    assert runs == result.history
 
 
 def test_calibrate_cb_to_a_rate():

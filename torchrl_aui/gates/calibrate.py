@@ -109,6 +109,7 @@ def calibrate_threshold(
     iterations: int = 5,
     tol: float = 0.02,
     seed: int | None = 0,
+    on_run: Callable[[float, float], None] | None = None,
 ) -> CalibrationResult:
     """Finds the threshold of ``gate_factory(threshold)`` that replans ``target_rate`` of the steps.
 
@@ -143,6 +144,8 @@ def calibrate_threshold(
         tol: accepted distance between achieved and target rate.
         seed: the seed of every run's episodes; ``None`` lets the runs draw
             new episodes from the env's and torch's current generators.
+        on_run: called with ``(threshold, rate)`` after every run, e.g. to
+            show progress.
 
     Returns:
         A :class:`CalibrationResult`.
@@ -185,6 +188,8 @@ def calibrate_threshold(
         total = replan.numel()
         rate = float(replan.float().mean())
         history.append((threshold, rate))
+        if on_run is not None:
+            on_run(threshold, rate)
         if abs(rate - target_rate) <= tol:
             break
         if rate > target_rate:
