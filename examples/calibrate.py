@@ -9,6 +9,10 @@ on ``--episodes`` calibration episodes (the same seeds for every threshold
 tried), then runs ``--check-seeds`` new episodes (seeds 1000..) with the chosen
 threshold and reports the rate reached there. Each finished (gate, target) is
 appended to ``<out>/calibration.jsonl``; rerunning skips it.
+
+A gate whose rate varies between episodes needs more of them: BICHO on
+Cartpole met every target with ``--episodes 30 --check-seeds 30`` and missed
+50 % with the defaults (docs/results.md).
 """
 from __future__ import annotations
 
