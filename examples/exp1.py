@@ -273,7 +273,7 @@ def main(argv=None):
             pool.join()
     rows = write_tables(records, specs, out, PAPER.get(w["task"].name, {}))
     sizes = ", ".join(f"{k} {v}" for k, v in planner_cfg.items()) or "preset planner"
-    plot(records, rows, out, w["preset"].plan_horizon, f"Experiment I, {w['task'].name} ({sizes})")
+    plot(records, rows, out, w["preset"].plan_horizon, f"Experiment I, {w['task'].name}\n({sizes})")
     print((out / "table.md").read_text())
 
 
