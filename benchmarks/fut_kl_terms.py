@@ -26,7 +26,6 @@ from exp1 import parse_planner  # noqa: E402
 from torchrl_aui.factory import make_planner  # noqa: E402
 from torchrl_aui.gated import GatedPlanner  # noqa: E402
 from torchrl_aui.gates import FUT  # noqa: E402
-from torchrl_aui.gates.projection import gaussian_kl  # noqa: E402
 from torchrl_aui.tasks import make_env  # noqa: E402
 from torchrl_aui.training import load_pretrained  # noqa: E402
 
@@ -47,9 +46,8 @@ def main(argv=None):
     def recording(td, im, ref):
         out = distributions(td, im, ref)
         p_loc, p_var, q_loc, q_scale = out
-        q_var, p_var = q_scale.square() + gate.var_floor, p_var + gate.var_floor
-        kl = gaussian_kl(p_loc, p_var, q_loc, q_var).sum(-1)[:, 0]
-        var_term = gaussian_kl(p_loc, p_var, p_loc, q_var).sum(-1)[:, 0]  # same means: variances only
+        kl = gate.step_kl(p_loc, p_var, q_loc, q_scale)[:, 0]
+        var_term = gate.step_kl(p_loc, p_var, p_loc, q_scale)[:, 0]  # same means: variances only
         mean_term = kl - var_term
         for age, v, m in zip(ref[:, 0].tolist(), var_term.tolist(), mean_term.tolist()):
             terms[age].append((v, m))

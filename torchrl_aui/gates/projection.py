@@ -161,6 +161,11 @@ class ProjectionGate(ReplanGate):
         """
         raise NotImplementedError
 
+    def step_kl(self, p_loc, p_var, q_loc, q_scale) -> torch.Tensor:
+        """``KL(p' || p*)`` per window step ``[N, L]``: summed over dims, both variances floored."""
+        q_var = q_scale.to(p_var).square() + self.var_floor
+        return gaussian_kl(p_loc, p_var + self.var_floor, q_loc.to(p_loc), q_var).sum(-1)
+
     def trust(self, td, step):
         obs = td.get(self.keys["observation"])
         plan = td.get(self.keys["plan_action"])
@@ -172,9 +177,7 @@ class ProjectionGate(ReplanGate):
         future = (step.unsqueeze(-1) + j).clamp(max=H - 1)
         im = self.project(obs, gather_steps(plan, future))
         ref = future if self.align == "time" else j.expand_as(future)
-        p_loc, p_var, q_loc, q_scale = self.distributions(td, im, ref)
-        q_var = q_scale.to(p_var).square() + self.var_floor
-        kl = gaussian_kl(p_loc, p_var + self.var_floor, q_loc.to(p_loc), q_var).sum(-1)
+        kl = self.step_kl(*self.distributions(td, im, ref))
         kl = kl.masked_fill(~torch.isfinite(kl), float("inf")).masked_fill(~valid, 0.0)
         if self.reduce == "sum":
             score = kl.sum(-1)
