@@ -41,19 +41,19 @@ def main(argv=None):
     preset = preset.replace(**parse_planner(args.planner))
     gate = FUT(beta=float("inf"), lookahead=1)
     terms = defaultdict(list)
-    distributions = gate.distributions
+    compare = gate.compare
 
     def recording(td, im, ref):
-        out = distributions(td, im, ref)
-        p_loc, p_var, q_loc, q_scale = out
-        kl = gate.step_kl(p_loc, p_var, q_loc, q_scale)[:, 0]
-        var_term = gate.step_kl(p_loc, p_var, p_loc, q_scale)[:, 0]  # same means: variances only
+        out = compare(td, im, ref)
+        p_loc, p_var, q_loc, q_var, floor = out
+        kl = gate.step_kl(p_loc, p_var, q_loc, q_var, floor)[:, 0]
+        var_term = gate.step_kl(p_loc, p_var, p_loc, q_var, floor)[:, 0]  # same means: variances only
         mean_term = kl - var_term
         for age, v, m in zip(ref[:, 0].tolist(), var_term.tolist(), mean_term.tolist()):
             terms[age].append((v, m))
         return out
 
-    gate.distributions = recording
+    gate.compare = recording
     policy = GatedPlanner(make_planner(task, model, preset), gate)
     for seed in range(args.seeds):
         env = policy.prepare_env(make_env(task))

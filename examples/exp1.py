@@ -228,7 +228,9 @@ def main(argv=None):
     p.add_argument("--checkpoint", required=True)
     p.add_argument("--gates", nargs="+", default=None,
                    help="gate specs (default: the task's sweep in paper_tables.SWEEPS)")
-    p.add_argument("--seeds", type=int, default=10)
+    p.add_argument("--seeds", type=int, default=10, help="episodes per setting")
+    p.add_argument("--first-seed", type=int, default=0,
+                   help="seeds are first-seed .. first-seed + seeds - 1 (env seed 10000 + seed)")
     p.add_argument("--workers", type=int, default=1)
     p.add_argument("--out", default="runs/exp1")
     p.add_argument("--planner", default=None,
@@ -254,7 +256,8 @@ def main(argv=None):
         raise SystemExit(f"{log} holds episodes of another planner config ({', '.join(sorted(mixed))}); "
                          f"use another --out for --planner {args.planner or '(preset)'}")
     done = {(r["spec"], r["seed"]) for r in records}
-    todo = [(args.checkpoint, s, seed, str(fsa_path), planner_cfg) for s in specs for seed in range(args.seeds)
+    seeds = range(args.first_seed, args.first_seed + args.seeds)
+    todo = [(args.checkpoint, s, seed, str(fsa_path), planner_cfg) for s in specs for seed in seeds
             if (s, seed) not in done]
     with open(log, "a") as f, tqdm(total=len(todo), desc="exp1 episodes") as bar:
         if args.workers > 1:

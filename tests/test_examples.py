@@ -99,3 +99,53 @@ def test_fut_kl_terms_covers_every_plan_age(checkpoint, capsys):
                                     for c in (var_term, mean_term, kl))
         assert int(steps) >= 1 and min(v, mv, m, mm) >= 0  # log x + 1/x - 1 >= 0
         assert abs(v + m - k) <= 0.011
+
+
+def _load_benchmark(name):
+    spec = importlib.util.spec_from_file_location(name, ROOT / "benchmarks" / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_gates_vs_nskip_calibrates_pairs_and_resumes(checkpoint, tmp_path):
+    import csv
+
+    bench = _load_benchmark("gates_vs_nskip")
+    args = ["--checkpoint", checkpoint, "--seeds", "2", "--out", str(tmp_path), "--gates", "gap:lookahead=8",
+            "--targets", "0.3", "--nskip", "1", "2", "3", "--paper", "fut:beta=2,lookahead=1",
+            "--calibration-episodes", "1", "--calibration-iterations", "2"]
+    bench.main(args)
+    rows = list(csv.DictReader(open(tmp_path / "table.csv")))
+    assert [r["method"] for r in rows] == ["baseline", "gap:lookahead=8", "fut:beta=2,lookahead=1 (paper)"]
+    assert rows[0]["diff_mean"] == "0.0" and rows[0]["replan_rate"] == "1.0"
+    episodes = [json.loads(line) for line in (tmp_path / "episodes.jsonl").read_text().splitlines()]
+    assert len(episodes) == 2 * 6 and {e["seed"] for e in episodes} == {0, 1}
+    gap = [e for e in episodes if e["spec"].startswith("gap")]
+    rate = sum(e["replans"] / e["steps"] for e in gap) / 2
+    assert float(rows[1]["replan_rate"]) == pytest.approx(rate)
+    assert (tmp_path / "reward_vs_rate.png").stat().st_size > 0
+    bench.main(args)  # resumes: nothing is rerun
+    assert len((tmp_path / "episodes.jsonl").read_text().splitlines()) == 12
+    assert len((tmp_path / "calibration.jsonl").read_text().splitlines()) == 1
+    with pytest.raises(SystemExit, match="holds results"):
+        bench.main([*args, "--planner", "population=12,elites=3"])
+
+
+def test_exp1_model_stages_and_open_loop_error(tmp_path, capsys):
+    import csv
+
+    _load_benchmark("exp1_model").main(["--task", "test_point1d", "--stages", "1", "2", "--out", str(tmp_path)])
+    stages = [tmp_path / "checkpoint_ep1.pt", tmp_path / "checkpoint_ep2.pt"]
+    assert all(p.exists() for p in stages) and (tmp_path / "learning.png").exists()
+    # stage 2 resumed stage 1: the same run as training 2 episodes at once
+    once = train("test_point1d", "cpu", out_dir=tmp_path / "once", episodes=2, seed=0, progress=False, logger=None)
+    printed = [float(line.split()[1]) for line in capsys.readouterr().out.splitlines() if line[:3].strip().isdigit()]
+    assert len(printed) == 3 and printed == pytest.approx([r["episode_reward"] for r in once.rows], abs=0.051)
+    out = tmp_path / "err"
+    _load_benchmark("open_loop_error").main(["--checkpoints", *map(str, stages), "--episodes", "1",
+                                             "--particles", "2", "--out", str(out)])
+    rows = list(csv.DictReader(open(out / "open_loop_error.csv")))
+    assert {r["checkpoint"] for r in rows} == {f"{tmp_path.name}/checkpoint_ep1", f"{tmp_path.name}/checkpoint_ep2"}
+    assert len(rows) == 2 * 8 and all(float(r["mean"]) >= 0 for r in rows)  # plan horizon 8
+    assert (out / "test_episodes.pt").exists() and (out / "open_loop_error.png").exists()

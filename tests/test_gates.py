@@ -11,7 +11,7 @@ import torch
 from tensordict import TensorDict
 
 from torchrl_aui import keys as K
-from torchrl_aui.gates import BICHO, CB, FSA, FUT, NSkip, ReplanGate, gaussian_kl
+from torchrl_aui.gates import BICHO, CB, FSA, FUT, NSkip, ReplanGate, ReturnGap, gaussian_kl, make_gate
 from torchrl_aui.gates.calibrate import threshold_for_rate
 from torchrl_aui.models import ProbabilisticEnsemble
 from torchrl_aui.planners import CEMPlanner, EnsembleModelEnv
@@ -64,6 +64,7 @@ def make_td(batch=(3,), steps=None, is_init=None, seed=0):
         K.PLAN_ACTION: torch.rand(*batch, H, A, generator=g) * 2 - 1,
         K.PLAN_OBS_LOC: torch.randn(*batch, H, O, generator=g),
         K.PLAN_OBS_SCALE: torch.rand(*batch, H, O, generator=g) + 0.5,
+        K.PLAN_OBS_MODEL_SCALE: torch.rand(*batch, H, O, generator=g) + 0.2,
         K.PLAN_REWARD_LOC: torch.randn(*batch, H, 1, generator=g),
         K.PLAN_REWARD_SCALE: torch.rand(*batch, H, 1, generator=g) + 0.5,
         K.PLAN_STEP: steps,
@@ -83,6 +84,11 @@ GATES = {
     "cb": lambda p: CB(1.5),
     "fut": lambda p: FUT(20.0, 2, planner=p),
     "bicho": lambda p: BICHO(5.0, 3, planner=p),
+    "fut_model": lambda p: FUT(20.0, 2, planner=p, scale="model", window="shrinking", direction="reverse"),
+    "bicho_paper": lambda p: BICHO(5.0, 3, planner=p, align="plan_start", window="shrinking", reduce="mean",
+                                   floor="relative", var_floor=1e-3),
+    "gap": lambda p: ReturnGap(0.5, H, planner=p),
+    "gap_state": lambda p: ReturnGap(0.5, 3, planner=p, reference="planned_state", reduce="mean"),
 }
 
 
@@ -125,7 +131,7 @@ class TestContract:
         renames = {
             "observation": "obs", "is_init": "reset", "plan_action": ("p", "a"),
             "plan_step": ("p", "i"), "obs_loc": ("p", "mu"), "obs_scale": ("p", "sd"),
-            "reward_loc": ("p", "rmu"), "reward_scale": ("p", "rsd"),
+            "obs_model_scale": ("p", "msd"), "reward_loc": ("p", "rmu"), "reward_scale": ("p", "rsd"),
             "replan": ("g", "r"), "score": ("g", "s"),
         }
         td = make_td((3,), steps=[0, 1, 2])
@@ -142,11 +148,11 @@ class TestContract:
 GATES_KEYS = {
     "observation": K.OBSERVATION, "is_init": K.IS_INIT, "plan_action": K.PLAN_ACTION,
     "plan_step": K.PLAN_STEP, "obs_loc": K.PLAN_OBS_LOC, "obs_scale": K.PLAN_OBS_SCALE,
-    "reward_loc": K.PLAN_REWARD_LOC, "reward_scale": K.PLAN_REWARD_SCALE,
+    "obs_model_scale": K.PLAN_OBS_MODEL_SCALE, "reward_loc": K.PLAN_REWARD_LOC, "reward_scale": K.PLAN_REWARD_SCALE,
 }
 
 
-@pytest.mark.parametrize("name", ["fsa", "cb", "fut", "bicho"])
+@pytest.mark.parametrize("name", ["fsa", "cb", "fut", "bicho", "fut_model", "gap", "gap_state"])
 def test_missing_required_entry_names_the_key(name, planner):
     gate = GATES[name](planner)
     missing = GATES_KEYS[gate.required[-1]]
@@ -383,6 +389,94 @@ def test_bicho_against_hand_computed_kl(planner, align):
         assert out[K.GATE_SCORE][row].item() == pytest.approx(total, rel=1e-3)
 
 
+def _window(i, la, window):
+    """The reference window length at candidate index ``i``."""
+    if window == "remaining":
+        return min(la, H - i)
+    return max(1, min(H - i, la - (i - 1)))
+
+
+@pytest.mark.parametrize("window", ["remaining", "shrinking"])
+@pytest.mark.parametrize("direction", ["forward", "reverse"])
+@pytest.mark.parametrize("floor", ["absolute", "relative"])
+@pytest.mark.parametrize("scale", ["mixture", "model"])
+def test_fut_options_against_hand_computed_kl(planner, window, direction, floor, scale):
+    td, cand = fut_fixture([0, 1, 3])
+    la, var_floor = 3, 1e-2
+    gate = FUT(1e9, la, planner=planner, window=window, direction=direction, floor=floor,
+               var_floor=var_floor, scale=scale, reduce="sum")
+    out = gate(td.clone())
+    obs = td[K.OBSERVATION].numpy()
+    scale_key = K.PLAN_OBS_SCALE if scale == "mixture" else K.PLAN_OBS_MODEL_SCALE
+    plan_scale = td[scale_key].numpy()
+    for row, i in enumerate(cand):
+        fl = var_floor if floor == "absolute" else var_floor * (plan_scale[row] ** 2).mean(0)
+        total = 0.0
+        for j in range(_window(i, la, window)):
+            p_loc, p_var = obs[row] + (j + 1) * DELTA.numpy(), TINY_VAR + fl
+            q_loc, q_var = td[K.PLAN_OBS_LOC][row, i + j].numpy(), plan_scale[row, i + j] ** 2 + fl
+            if direction == "forward":
+                kl = 0.5 * (np.log(q_var / p_var) + (p_var + (p_loc - q_loc) ** 2) / q_var - 1)
+            else:
+                kl = 0.5 * (np.log(p_var / q_var) + (q_var + (p_loc - q_loc) ** 2) / p_var - 1)
+            total += kl.sum()
+        assert out[K.GATE_SCORE][row].item() == pytest.approx(total, rel=1e-3)
+
+
+def test_shrinking_window_follows_the_paper():
+    gate = FUT(1.0, 4, window="shrinking")
+    steps = torch.arange(1, H)
+    # paper: L = min(H, LA - i') with plan age i' = step - 1, at least one step, never past the plan
+    assert gate.window_length(steps, H).tolist() == [4, 3, 2, 1, 1]
+    assert FUT(1.0, 4).window_length(steps, H).tolist() == [4, 4, 3, 2, 1]
+
+
+@pytest.mark.parametrize("align", ["time", "plan_start"])
+@pytest.mark.parametrize("reduce", ["sum", "mean", "max"])
+def test_return_gap_against_hand_computed_shortfall(planner, align, reduce):
+    td, cand = fut_fixture([0, 2, 4])
+    la = 3
+    out = ReturnGap(1e9, la, planner=planner, align=align, reduce=reduce)(td.clone())
+    obs = td[K.OBSERVATION].numpy()
+    for row, i in enumerate(cand):
+        gaps = []
+        for j in range(min(la, H - i)):
+            projected = (obs[row] + (j + 1) * DELTA.numpy()).sum()  # sum_reward of the re-projected state
+            ref = i + j if align == "time" else j
+            gaps.append(td[K.PLAN_REWARD_LOC][row, ref, 0].item() - projected)
+        want = {"sum": np.sum, "mean": np.mean, "max": np.max}[reduce](gaps)
+        assert out[K.GATE_SCORE][row].item() == pytest.approx(want, rel=1e-4, abs=1e-5)
+
+
+@pytest.mark.parametrize("window", ["remaining", "shrinking"])
+def test_return_gap_from_the_planned_state(planner, window):
+    td, cand = fut_fixture([0, 2, 3])
+    la = 3
+    gate = ReturnGap(1e9, la, planner=planner, reference="planned_state", window=window)
+    out = gate(td.clone())
+    obs, planned = td[K.OBSERVATION].numpy(), td[K.PLAN_OBS_LOC].numpy()
+    for row, i in enumerate(cand):
+        # both projections add DELTA per step, so each step's gap is the start states' reward difference
+        want = _window(i, la, window) * (planned[row, i - 1].sum() - obs[row].sum())
+        assert out[K.GATE_SCORE][row].item() == pytest.approx(want, rel=1e-4, abs=1e-5)
+    assert gate.counters["model_rows"] == 2 * planner.particles * 3 * max(_window(i, la, window) for i in cand)
+
+
+def test_return_gap_keeps_a_plan_that_does_better_than_promised(planner):
+    td, cand = fut_fixture([1])
+    td[K.PLAN_REWARD_LOC][:] = -100.0  # the plan promised far less than the re-projection finds
+    out = ReturnGap(1e-9, H, planner=planner)(td)
+    assert not out[K.GATE_REPLAN].any() and out[K.GATE_SCORE].item() < 0
+
+
+def test_make_gate_takes_the_base_class_options(planner):
+    gate = make_gate("fut:beta=2,lookahead=3,window=shrinking,direction=reverse,floor=relative,scale=model")
+    assert (gate.window, gate.direction, gate.floor, gate.scale) == ("shrinking", "reverse", "relative", "model")
+    assert make_gate("gap:beta=0.5,lookahead=25,reduce=mean").reduce == "mean"
+    with pytest.raises(TypeError, match="window"):
+        make_gate("bicho:beta=1,lookahead=2,scale=model")  # lists what BICHO takes
+
+
 def test_projection_counts_model_rows(planner):
     gate = FUT(1.0, 3, planner=planner)
     gate(make_td((3,), steps=[0, 3, H - 1]))
@@ -422,6 +516,12 @@ def test_threshold_for_rate():
     (lambda: FUT(1.0, 2, reduce="avg"), "reduce must be one of"),
     (lambda: BICHO(1.0, 2, align="start"), "align must be one of"),
     (lambda: FUT(1.0, 2, var_floor=0.0), "var_floor"),
+    (lambda: FUT(1.0, 2, window="paper"), "window must be one of"),
+    (lambda: FUT(1.0, 2, direction="both"), "direction must be one of"),
+    (lambda: BICHO(1.0, 2, floor="rel"), "floor must be one of"),
+    (lambda: FUT(1.0, 2, scale="member"), "scale must be one of"),
+    (lambda: ReturnGap(-0.1, 2), "beta must be >= 0"),
+    (lambda: ReturnGap(0.1, 2, reference="state"), "reference must be one of"),
 ])
 def test_bad_hyper_parameters(build, match):
     with pytest.raises(ValueError, match=match):

@@ -1,6 +1,8 @@
 """The warm-started CEM planner over the fused TS-inf rollout."""
 from __future__ import annotations
 
+import math
+
 import pytest
 import torch
 from tensordict import TensorDict
@@ -182,7 +184,8 @@ def test_written_keys_and_shapes(batch_shape):
     expected = {
         K.ACTION: (A,), K.PLAN_ACTION: (H, A), K.PLAN_STEP: (1,),
         K.PLAN_OBS_LOC: (H, O), K.PLAN_OBS_SCALE: (H, O), K.PLAN_OBS_EPISTEMIC: (H, O),
-        K.PLAN_OBS_ALEATORIC: (H, O), K.PLAN_REWARD_LOC: (H, 1), K.PLAN_REWARD_SCALE: (H, 1),
+        K.PLAN_OBS_ALEATORIC: (H, O), K.PLAN_OBS_MODEL_SCALE: (H, O), K.PLAN_REWARD_LOC: (H, 1),
+        K.PLAN_REWARD_SCALE: (H, 1),
     }
     assert set(planner.out_keys) == set(expected)
     for key, shape in expected.items():
@@ -211,6 +214,25 @@ def test_imagined_statistics(batch_shape):
     torch.testing.assert_close(td[K.PLAN_OBS_LOC][..., 0, :].reshape(-1, 2), loc.mean(0))
     torch.testing.assert_close(epi[..., 0, :].reshape(-1, 2), loc.std(0, unbiased=False))
     torch.testing.assert_close(ale[..., 0, :].reshape(-1, 2), var.mean(0).sqrt())
+    torch.testing.assert_close(td[K.PLAN_OBS_MODEL_SCALE][..., 0, :].reshape(-1, 2), var.mean(0).sqrt())
+    assert (td[K.PLAN_OBS_MODEL_SCALE] <= scale * (1 + 1e-5)).all()
+
+
+def test_model_scale_does_not_accumulate():
+    """A model with a constant one-step std of 0.1: the mixture std grows with the horizon, the model std does not."""
+    model = ProbabilisticEnsemble(2, 2, ensemble_size=2, hidden=8, num_layers=1)
+    with torch.no_grad():
+        for w in model.weights:
+            w.zero_()
+        for b in model.biases:
+            b.zero_()
+        model.biases[-1][..., :2] = 0.1
+        model.biases[-1][..., 2:] = math.log(0.01)
+    planner = _planner(model, particles=200, planning_horizon=6, population=8, elites=2, iterations=1)
+    td = planner(TensorDict({"observation": torch.zeros(2)}, []))
+    model_scale, scale = td[K.PLAN_OBS_MODEL_SCALE], td[K.PLAN_OBS_SCALE]
+    torch.testing.assert_close(model_scale, torch.full_like(model_scale, 0.1), atol=1e-4, rtol=1e-3)
+    assert (scale[-1] > 2 * scale[0]).all()  # sqrt(6) x 0.1 against 0.1, up to sampling noise
 
 
 def test_imagined_scales_vanish_for_identical_noise_free_members(linear_dynamics):

@@ -15,7 +15,7 @@ import torch
 from . import keys as K
 
 __all__ = ["EXP1_COLUMNS", "EXP2_COLUMNS", "exp1_row", "exp2_row", "skip_runs", "prediction_errors",
-           "MissingRunsError"]
+           "MissingRunsError", "interpolate_reward", "paired_vs_nskip"]
 
 EXP1_COLUMNS = ("Rw", "RwSTD", "Rc", "RcSTD", "RcPer", "i mean", "i STD", "RwMin", "RwMax", "wall [s]")
 EXP2_COLUMNS = ("Rw", "RwSTD", "RcPer@Max", "EpN@Max", "RelEp#@Max", "RelPlan@Max", "RcPer", "plan time [s]", "wall [s]")
@@ -125,4 +125,86 @@ def exp2_row(runs: Mapping[int, Sequence[Mapping]], baseline_episode_time: float
         "RcPer@Max": mean(cols["RcPer@Max"]), "EpN@Max": mean(cols["EpN@Max"]),
         "RelEp#@Max": mean(cols["RelEp#@Max"]), "RelPlan@Max": mean(cols["RelPlan@Max"]),
         "RcPer": mean(cols["RcPer"]), "plan time [s]": mean(cols["plan"]), "wall [s]": mean(cols["wall"]),
+    }
+
+
+def interpolate_reward(curve: Sequence[tuple[float, float]], rate: float) -> float:
+    """Reward at replanning ``rate`` on a piecewise-linear ``curve`` of ``(rate, reward)`` points.
+
+    Used to put a gate and N-Skip at the same rate: N-Skip only reaches the
+    rates ``1 / (n + 1)``, so a rate between two settings is read off the
+    line through them. NaN outside the curve's range (no extrapolation).
+
+    Examples:
+        >>> interpolate_reward([(0.25, 170.0), (0.2, 160.0)], 0.225)
+        165.0
+        >>> interpolate_reward([(0.25, 170.0), (0.2, 160.0)], 0.1)
+        nan
+    """
+    pts = sorted(curve)
+    rates = [r for r, _ in pts]
+    if not pts or not rates[0] <= rate <= rates[-1]:
+        return math.nan
+    return float(np.interp(rate, rates, [w for _, w in pts]))
+
+
+def paired_vs_nskip(method: Sequence[Mapping], nskip: Sequence[Mapping], *, confidence: float = 0.95) -> dict:
+    """A method against N-Skip at the method's mean replanning rate, paired by seed.
+
+    ``method`` and ``nskip`` are episode records with ``seed``, ``reward``,
+    ``replans`` and ``steps`` (``nskip`` holds several N-Skip settings on the
+    same seeds). For every seed of ``method``, N-Skip's reward on that seed is
+    interpolated (:func:`interpolate_reward`) at the method's mean rate over
+    all its seeds, so that both spend the same planning compute on average;
+    the difference is the method's reward minus that. The interval is
+    Student's t over the seeds' differences.
+
+    Returns:
+        ``seeds``, ``replan_rate``, ``reward_mean``, ``reward_std``,
+        ``nskip_reward_mean``, ``diff_mean``, ``diff_ci_low``,
+        ``diff_ci_high`` and ``nskip_between`` (the two N-Skip rates the
+        comparison interpolates between, equal when it hits one); NaN
+        differences when the rate lies outside N-Skip's range.
+
+    Raises:
+        MissingRunsError: a seed of ``method`` has fewer than one N-Skip episode.
+
+    Examples:
+        >>> nskip = [{"seed": s, "reward": w, "replans": rc, "steps": 200}
+        ...          for s in (0, 1) for rc, w in ((50, 170.0), (40, 160.0))]
+        >>> gate = [{"seed": 0, "reward": 171.0, "replans": 45, "steps": 200},
+        ...         {"seed": 1, "reward": 169.0, "replans": 45, "steps": 200}]
+        >>> out = paired_vs_nskip(gate, nskip)
+        >>> out["replan_rate"], out["nskip_reward_mean"], out["diff_mean"]
+        (0.225, 165.0, 5.0)
+    """
+    from scipy import stats
+
+    if not method:
+        raise ValueError("paired_vs_nskip needs at least one episode of the method")
+    rate = float(np.mean([e["replans"] / e["steps"] for e in method]))
+    curves: dict = {}
+    for e in nskip:
+        curves.setdefault(e["seed"], []).append((e["replans"] / e["steps"], e["reward"]))
+    missing = sorted({e["seed"] for e in method} - set(curves))
+    if missing:
+        raise MissingRunsError(f"no N-Skip episodes for seeds {missing}")
+    rewards = np.array([e["reward"] for e in method], dtype=float)
+    base = np.array([interpolate_reward(curves[e["seed"]], rate) for e in method])
+    diff = rewards - base
+    n = len(diff)
+    mean = float(diff.mean())
+    if n > 1 and np.isfinite(diff).all():
+        half = float(stats.t.ppf(0.5 + confidence / 2, n - 1) * diff.std(ddof=1) / math.sqrt(n))
+    else:
+        half = math.nan
+    all_rates = sorted({round(r, 6) for c in curves.values() for r, _ in c})
+    below = max((r for r in all_rates if r <= rate + 1e-9), default=math.nan)
+    above = min((r for r in all_rates if r >= rate - 1e-9), default=math.nan)
+    return {
+        "seeds": n, "replan_rate": rate,
+        "reward_mean": float(rewards.mean()), "reward_std": float(rewards.std()),
+        "nskip_reward_mean": float(base.mean()), "diff_mean": mean,
+        "diff_ci_low": mean - half, "diff_ci_high": mean + half,
+        "nskip_between": (below, above),
     }

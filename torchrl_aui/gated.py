@@ -18,9 +18,6 @@ __all__ = ["GatedPlanner", "GATE_STEPS"]
 GATE_STEPS: NestedKey = K.GATE_STEPS
 """Default key of the per-step run-length diagnostic written by :class:`GatedPlanner`."""
 
-_SHARED = ("observation", "is_init", "plan_action", "plan_step", "obs_loc", "obs_scale",
-           "reward_loc", "reward_scale")
-
 
 class GatedPlanner(TensorDictModuleBase):
     """A planner that replans only the batch rows its gate does not trust (Alg. 2 of the paper).

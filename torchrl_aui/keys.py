@@ -17,6 +17,7 @@ key                                       shape           meaning
 ``("plan", "obs", "scale")``              ``[*B, H, O]``  its total std over particles
 ``("plan", "obs", "epistemic")``          ``[*B, H, O]``  std of the per-member means
 ``("plan", "obs", "aleatoric")``          ``[*B, H, O]``  within-member std
+``("plan", "obs", "model_scale")``        ``[*B, H, O]``  the ensemble's own one-step std at that step
 ``("plan", "reward", "loc")``             ``[*B, H, 1]``  imagined reward mean, per plan step
 ``("plan", "reward", "scale")``           ``[*B, H, 1]``  its std over particles
 ``("plan", "step")``                      ``[*B, 1]``     index in the plan of the action executed now
@@ -38,6 +39,7 @@ PLAN_OBS_LOC = ("plan", "obs", "loc")
 PLAN_OBS_SCALE = ("plan", "obs", "scale")
 PLAN_OBS_EPISTEMIC = ("plan", "obs", "epistemic")
 PLAN_OBS_ALEATORIC = ("plan", "obs", "aleatoric")
+PLAN_OBS_MODEL_SCALE = ("plan", "obs", "model_scale")
 PLAN_REWARD_LOC = ("plan", "reward", "loc")
 PLAN_REWARD_SCALE = ("plan", "reward", "scale")
 PLAN_STEP = ("plan", "step")

@@ -10,7 +10,8 @@ from .cb import CB
 from .fsa import FSA
 from .fut import FUT
 from .n_skip import NSkip
-from .projection import ProjectionGate, gaussian_kl
+from .projection import KLProjectionGate, ProjectionGate, gaussian_kl
+from .return_gap import ReturnGap
 from .registry import GATES, gate_label, make_gate, parse_gate_spec, register_gate
 
 __all__ = [
@@ -22,7 +23,9 @@ __all__ = [
     "CB",
     "FUT",
     "BICHO",
+    "ReturnGap",
     "ProjectionGate",
+    "KLProjectionGate",
     "gaussian_kl",
     "CalibrationResult",
     "calibrate_threshold",

@@ -34,6 +34,7 @@ DEFAULT_GATE_KEYS: dict[str, NestedKey] = {
     "plan_step": K.PLAN_STEP,
     "obs_loc": K.PLAN_OBS_LOC,
     "obs_scale": K.PLAN_OBS_SCALE,
+    "obs_model_scale": K.PLAN_OBS_MODEL_SCALE,
     "reward_loc": K.PLAN_REWARD_LOC,
     "reward_scale": K.PLAN_REWARD_SCALE,
     "replan": K.GATE_REPLAN,
@@ -41,7 +42,7 @@ DEFAULT_GATE_KEYS: dict[str, NestedKey] = {
 }
 """Names a gate's keys go by in :meth:`ReplanGate.set_keys`, with their defaults."""
 
-_PER_STEP = ("plan_action", "obs_loc", "obs_scale", "reward_loc", "reward_scale")
+_PER_STEP = ("plan_action", "obs_loc", "obs_scale", "obs_model_scale", "reward_loc", "reward_scale")
 
 
 @dataclass
@@ -335,7 +336,7 @@ class ReplanGate(TensorDictModuleBase):
                     f"{tuple(batch)}, got {tuple(value.shape)}"
                 )
             dims[name] = value.shape[-1]
-        for name in ("obs_loc", "obs_scale"):
+        for name in ("obs_loc", "obs_scale", "obs_model_scale"):
             if "observation" in dims and name in dims and dims[name] != dims["observation"]:
                 raise ValueError(
                     f"{type(self).__name__}: {self._keys[name]!r} has {dims[name]} state dims but "

@@ -1,22 +1,22 @@
 """Bound Imagined Cost Horizon Omission (BICHO): does the re-projected reward match the plan's?"""
 from __future__ import annotations
 
-from .base import gather_steps
-from .projection import ProjectionGate
+from .projection import KLProjectionGate
 
 __all__ = ["BICHO"]
 
 
-class BICHO(ProjectionGate):
+class BICHO(KLProjectionGate):
     """Replans when the re-projected reward distributions drift from the plan's (paper, Alg. 6).
 
     The same re-projection as :class:`~torchrl_aui.gates.FUT`, compared on
     the imagined reward (``("plan", "reward", "loc")`` and
     ``("plan", "reward", "scale")``): ``KL(p'_r || p*_r)`` of univariate
-    Gaussians reduced over ``min(lookahead, remaining)`` steps, kept iff
-    ``< beta``. ``align="time"`` compares the same future instants;
-    ``align="plan_start"`` compares with the first rewards of the plan, as
-    Alg. 6 writes it (see :class:`ProjectionGate`).
+    Gaussians reduced over the window, kept iff ``< beta``. ``align="time"``
+    compares the same future instants; ``align="plan_start"`` compares with
+    the first rewards of the plan, as Alg. 6 writes it (see
+    :class:`~torchrl_aui.gates.ProjectionGate` and
+    :class:`~torchrl_aui.gates.KLProjectionGate` for every option).
 
     Examples:
         >>> import torch
@@ -34,8 +34,7 @@ class BICHO(ProjectionGate):
     """
 
     required = ("observation", "plan_action", "reward_loc", "reward_scale")
+    plan_keys = ("reward_loc", "reward_scale")
 
-    def distributions(self, td, im, ref):
-        q_loc = gather_steps(td.get(self.keys["reward_loc"]), ref)
-        q_scale = gather_steps(td.get(self.keys["reward_scale"]), ref)
-        return im.reward_loc[:, 0].unsqueeze(-1), im.reward_var[:, 0].unsqueeze(-1), q_loc, q_scale
+    def projected(self, im):
+        return im.reward_loc[:, 0].unsqueeze(-1), im.reward_var[:, 0].unsqueeze(-1)

@@ -1,21 +1,33 @@
 """Probabilistic future trust (FUT): does the re-projected future still match the plan's states?"""
 from __future__ import annotations
 
-from .base import gather_steps
-from .projection import ProjectionGate
+from .projection import KLProjectionGate, _choice
 
-__all__ = ["FUT"]
+__all__ = ["FUT", "SCALES"]
+
+SCALES = ("mixture", "model")
 
 
-class FUT(ProjectionGate):
+class FUT(KLProjectionGate):
     """Replans when the re-projected state distributions drift from the plan's (paper, Alg. 5).
 
     After each executed step the remaining planned actions are rolled out
-    from the real state and, over ``min(lookahead, remaining)`` steps,
-    ``KL(p'_s || p*_s)`` of the diagonal state Gaussians is summed over state
-    dims and reduced over steps (see :class:`ProjectionGate` for ``reduce``,
-    ``align`` and the variance floor). The plan is kept iff it is ``< beta``.
-    Reads ``("plan", "obs", "loc")`` and ``("plan", "obs", "scale")``.
+    from the real state and, over the window, ``KL(p'_s || p*_s)`` of the
+    diagonal state Gaussians is summed over state dims and reduced over steps
+    (see :class:`~torchrl_aui.gates.ProjectionGate` and
+    :class:`~torchrl_aui.gates.KLProjectionGate` for the options). The plan
+    is kept iff the score is ``< beta``.
+
+    ``scale`` chooses the variance of both distributions:
+
+    * ``"mixture"``: the particle mixture's total variance
+      (``("plan", "obs", "scale")``). The plan's grows along the horizon, the
+      one-step re-projection's does not, so the KL grows with plan age even
+      when the real state follows the plan.
+    * ``"model"``: the ensemble's own predicted variance of each step
+      (``("plan", "obs", "model_scale")``), which does not accumulate; the
+      score then measures how far the re-projected mean has moved from the
+      plan's in units of one-step model noise.
 
     Examples:
         >>> import torch
@@ -27,15 +39,21 @@ class FUT(ProjectionGate):
         ...                        torch.ones(1), particles=4)
         >>> planner = CEMPlanner(env, planning_horizon=6, population=8, elites=2, iterations=1)
         >>> td = planner(TensorDict({"observation": torch.zeros(2, 3)}, [2]))
-        >>> gate = FUT(beta=1e3, lookahead=3, planner=planner)
+        >>> gate = FUT(beta=1e3, lookahead=3, planner=planner, scale="model")
         >>> td = gate(td)
         >>> td["gate", "replan"].shape, td["gate", "score"].shape
         (torch.Size([2, 1]), torch.Size([2, 1]))
     """
 
-    required = ("observation", "plan_action", "obs_loc", "obs_scale")
+    def __init__(self, beta: float, lookahead: int, *, scale: str = "mixture", **options):
+        super().__init__(beta, lookahead, **options)
+        self.scale = _choice(type(self).__name__, "scale", scale, SCALES)
+        self.plan_keys = ("obs_loc", "obs_scale" if scale == "mixture" else "obs_model_scale")
+        self.required = ("observation", "plan_action", *self.plan_keys)
 
-    def distributions(self, td, im, ref):
-        q_loc = gather_steps(td.get(self.keys["obs_loc"]), ref)
-        q_scale = gather_steps(td.get(self.keys["obs_scale"]), ref)
-        return im.obs_loc[:, 0], im.obs_var[:, 0], q_loc, q_scale
+    def projected(self, im):
+        var = im.obs_var if self.scale == "mixture" else im.obs_model_var
+        return im.obs_loc[:, 0], var[:, 0]
+
+    def extra_repr(self) -> str:
+        return super().extra_repr() + f", scale={self.scale!r}"

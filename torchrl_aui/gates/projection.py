@@ -1,17 +1,29 @@
-"""Shared machinery of the gates that re-project the plan from the real state (FUT, BICHO)."""
+"""Shared machinery of the gates that re-project the plan from the real state (FUT, BICHO, ReturnGap).
+
+The paper's Alg. 5 and 6 leave several things open (which steps are compared,
+over which window, how the steps are combined, which variance the plan's
+distribution has, which way the KL goes, how a zero variance is handled).
+Each reading is a named option here, so that it can be chosen and measured;
+``docs/gates.md`` lists them with what the paper writes and what was measured.
+"""
 from __future__ import annotations
 
 import numbers
+from dataclasses import dataclass
 
 import torch
 
 from ..planners.imagine import Imagination, check_particles, imagine
 from .base import ReplanGate, check_nonnegative, gather_steps
 
-__all__ = ["ProjectionGate", "gaussian_kl", "REDUCTIONS", "ALIGNMENTS"]
+__all__ = ["ProjectionGate", "KLProjectionGate", "Window", "gaussian_kl", "REDUCTIONS", "ALIGNMENTS", "WINDOWS",
+           "DIRECTIONS", "FLOORS"]
 
 REDUCTIONS = ("sum", "mean", "max")
 ALIGNMENTS = ("time", "plan_start")
+WINDOWS = ("remaining", "shrinking")
+DIRECTIONS = ("forward", "reverse")
+FLOORS = ("absolute", "relative")
 
 
 def gaussian_kl(p_loc: torch.Tensor, p_var: torch.Tensor, q_loc: torch.Tensor,
@@ -28,49 +40,72 @@ def gaussian_kl(p_loc: torch.Tensor, p_var: torch.Tensor, q_loc: torch.Tensor,
     return 0.5 * (torch.log(q_var / p_var) + (p_var + (p_loc - q_loc).square()) / q_var - 1.0)
 
 
+def _choice(owner: str, name: str, value: str, allowed: tuple[str, ...]) -> str:
+    if value not in allowed:
+        raise ValueError(f"{owner}: {name} must be one of {allowed}, got {value!r}")
+    return value
+
+
+@dataclass
+class Window:
+    """What a projection gate compares, for ``N`` rows and a window padded to ``L`` steps.
+
+    Attributes:
+        step: ``[N]`` candidate indices (actions executed so far).
+        actions: ``[N, L, A]`` the plan's remaining actions that were re-projected.
+        ref: ``[N, L]`` plan indices that projection step ``j`` is compared with.
+        valid: ``[N, L]`` bool, the step is inside the row's window.
+    """
+
+    step: torch.Tensor
+    actions: torch.Tensor
+    ref: torch.Tensor
+    valid: torch.Tensor
+
+
 class ProjectionGate(ReplanGate):
-    """Base of FUT and BICHO: re-project the rest of the plan and compare with the plan.
+    """Base of the gates that re-project the rest of the plan from the state actually reached.
 
-    At candidate index ``i`` the remaining actions ``plan.action[i:]`` are
-    rolled out from the state actually reached with ``particles`` TS-inf
-    particles through the planner's ensemble (one fused
-    :func:`~torchrl_aui.planners.imagine` call for all rows). Step ``j`` of
-    this projection, ``p'_j``, is the distribution after action ``i + j``.
-    Over the next ``L = min(lookahead, H - i)`` steps it is compared with the
-    plan's distribution ``p*`` by ``KL(p'_j || p*_j)`` of diagonal Gaussians,
-    summed over dims, and reduced over the ``L`` steps.
+    At candidate index ``i`` (actions executed so far) the remaining actions
+    ``plan.action[i:]`` are rolled out from the real state with ``particles``
+    TS-inf particles through the planner's ensemble, one fused
+    :func:`~torchrl_aui.planners.imagine` call for all rows. Step ``j`` of the
+    projection, ``p'_j``, is the distribution after action ``i + j``. A
+    subclass scores each step of the window against the plan
+    (:meth:`step_scores`); the scores are reduced over the window and the plan
+    is trusted iff the result is ``< beta`` (a non-finite step scores ``inf``).
 
-    * ``align="time"`` (default): ``p*_j`` is plan step ``i + j``, the same
-      future instant (the paper's Alg. 5, and the text of Alg. 6).
-    * ``align="plan_start"``: ``p*_j`` is plan step ``j``, the start of the
-      plan, literally as Alg. 6 writes ``p*_{r(t+1:L)}``; it asks whether the
-      future still looks like the plan looked when it was made (an
+    Options (each one a reading of the paper's Alg. 5/6):
+
+    * ``window``: how many steps are compared.
+      ``"remaining"``: ``L = min(lookahead, H - i)``, at most ``lookahead``
+      steps of what is left of the plan.
+      ``"shrinking"``: the paper's ``L = min(H, LA - i')`` with its plan age
+      ``i' = i - 1`` (0 at the first check after a replan), so the window
+      shrinks as the plan ages; it never drops below one step.
+    * ``align``: what projection step ``j`` is compared with.
+      ``"time"``: plan step ``i + j``, the same future instant.
+      ``"plan_start"``: plan step ``j``, literally Alg. 6's ``p*_{r(t+1:L)}``:
+      does the future still look like it looked when the plan was made (an
       equilibrium test).
-    * ``reduce="sum"`` (default) is the KL of the joint over the window with
-      independent steps; ``"mean"`` divides by ``L`` so that ``beta`` does
-      not depend on how much of the window is left near the end of the plan;
-      ``"max"`` takes the worst step.
+    * ``reduce``: ``"sum"`` over the window (the KL of the joint with
+      independent steps), ``"mean"`` (the sum over ``L``, so ``beta`` does
+      not depend on the window's length) or ``"max"`` (the worst step).
 
-    Both variances get ``var_floor`` added before the KL, so a deterministic
-    model (zero std) gives a finite, very large divergence instead of a
-    division by zero. Rows are processed together: the window is padded to
-    the longest ``L`` in the batch and padded steps are masked out. The plan
-    is trusted iff the score is ``< beta`` (a diverged, non-finite projection
-    scores ``inf``).
-
-    Subclasses implement :meth:`distributions`.
+    Rows are processed together: the window is padded to the longest ``L``
+    in the batch and padded steps are masked out.
 
     Args:
-        beta: the KL threshold, ``>= 0``.
-        lookahead: ``LA >= 1``, the steps compared.
+        beta: the threshold, ``>= 0``.
+        lookahead: ``LA >= 1``.
         planner: the :class:`~torchrl_aui.planners.CEMPlanner` whose ensemble,
             reward and termination functions are used; bound automatically by
             :class:`~torchrl_aui.gated.GatedPlanner` when omitted. The gate
             references it, it does not own it.
         particles: re-projection particles (default: the planner's).
-        reduce: ``"sum"``, ``"mean"`` or ``"max"`` over steps.
+        reduce: ``"sum"``, ``"mean"`` or ``"max"``.
         align: ``"time"`` or ``"plan_start"``.
-        var_floor: added to both variances.
+        window: ``"remaining"`` or ``"shrinking"``.
     """
 
     threshold_name = "beta"
@@ -78,24 +113,18 @@ class ProjectionGate(ReplanGate):
     needs_planner = True
 
     def __init__(self, beta: float, lookahead: int, *, planner=None, particles: int | None = None,
-                 reduce: str = "sum", align: str = "time", var_floor: float = 1e-6):
+                 reduce: str = "sum", align: str = "time", window: str = "remaining"):
         super().__init__()
         name = type(self).__name__
         self.beta = check_nonnegative("beta", beta, name)
         if isinstance(lookahead, bool) or not isinstance(lookahead, numbers.Integral) or lookahead < 1:
             raise ValueError(f"{name}: lookahead must be an integer >= 1, got {lookahead!r}")
-        if reduce not in REDUCTIONS:
-            raise ValueError(f"{name}: reduce must be one of {REDUCTIONS}, got {reduce!r}")
-        if align not in ALIGNMENTS:
-            raise ValueError(f"{name}: align must be one of {ALIGNMENTS}, got {align!r}")
         if particles is not None and (isinstance(particles, bool) or int(particles) != particles or particles < 1):
             raise ValueError(f"{name}: particles must be None or an integer >= 1, got {particles!r}")
-        if not var_floor > 0:
-            raise ValueError(f"{name}: var_floor must be > 0, got {var_floor}")
         self.lookahead = int(lookahead)
-        self.reduce = reduce
-        self.align = align
-        self.var_floor = float(var_floor)
+        self.reduce = _choice(name, "reduce", reduce, REDUCTIONS)
+        self.align = _choice(name, "align", align, ALIGNMENTS)
+        self.window = _choice(name, "window", window, WINDOWS)
         self._particles = None if particles is None else int(particles)
         object.__setattr__(self, "_planner", None)
         if planner is not None:
@@ -148,45 +177,118 @@ class ProjectionGate(ReplanGate):
         return im
 
     # --------------------------------------------------------------- gating
-    def distributions(self, td, im: Imagination, ref: torch.Tensor):
-        """Re-projected and planned Gaussians over the window.
+    def window_length(self, step: torch.Tensor, horizon: int) -> torch.Tensor:
+        """Steps compared at candidate indices ``step [N]`` (``1 <= step < H``): ``[N]``, at least 1."""
+        left = horizon - step
+        if self.window == "remaining":
+            return left.clamp(max=self.lookahead)
+        return torch.minimum(left, self.lookahead - step + 1).clamp(min=1)
+
+    def step_scores(self, td, im: Imagination, window: Window) -> torch.Tensor:
+        """The score of every window step ``[N, L]``.
 
         Args:
             td: the ``[N]`` rows being evaluated.
-            im: the projection, per-step stats ``[N, 1, L, .]``.
-            ref: ``[N, L]`` plan indices to compare step ``j`` with.
-
-        Returns:
-            ``(p_loc, p_var, q_loc, q_scale)``, each ``[N, L, D]``.
+            im: the projection from the real state, per-step stats ``[N, 1, L, .]``.
+            window: the steps compared (:class:`Window`).
         """
-        raise NotImplementedError
-
-    def step_kl(self, p_loc, p_var, q_loc, q_scale) -> torch.Tensor:
-        """``KL(p' || p*)`` per window step ``[N, L]``: summed over dims, both variances floored."""
-        q_var = q_scale.to(p_var).square() + self.var_floor
-        return gaussian_kl(p_loc, p_var + self.var_floor, q_loc.to(p_loc), q_var).sum(-1)
+        raise NotImplementedError(f"{type(self).__name__} must implement step_scores(td, im, ref)")
 
     def trust(self, td, step):
         obs = td.get(self.keys["observation"])
         plan = td.get(self.keys["plan_action"])
         H = plan.shape[1]
-        length = (H - step).clamp(max=self.lookahead)
+        length = self.window_length(step, H)
         L = int(length.max())
         j = torch.arange(L, device=step.device)
         valid = j < length.unsqueeze(-1)
         future = (step.unsqueeze(-1) + j).clamp(max=H - 1)
-        im = self.project(obs, gather_steps(plan, future))
+        actions = gather_steps(plan, future)
         ref = future if self.align == "time" else j.expand_as(future)
-        kl = self.step_kl(*self.distributions(td, im, ref))
-        kl = kl.masked_fill(~torch.isfinite(kl), float("inf")).masked_fill(~valid, 0.0)
-        if self.reduce == "sum":
-            score = kl.sum(-1)
-        elif self.reduce == "mean":
-            score = kl.sum(-1) / length.to(kl)
+        window = Window(step, actions, ref, valid)
+        scores = self.step_scores(td, self.project(obs, actions), window)
+        scores = scores.masked_fill(~torch.isfinite(scores), float("inf"))
+        if self.reduce == "max":
+            score = scores.masked_fill(~valid, float("-inf")).amax(-1)
         else:
-            score = kl.amax(-1)
+            score = scores.masked_fill(~valid, 0.0).sum(-1)
+            if self.reduce == "mean":
+                score = score / length.to(score)
         return score < self.beta, score
 
     def extra_repr(self) -> str:
         return (f"beta={self.beta}, lookahead={self.lookahead}, reduce={self.reduce!r}, "
-                f"align={self.align!r}, particles={self._particles}")
+                f"align={self.align!r}, window={self.window!r}, particles={self._particles}")
+
+
+class KLProjectionGate(ProjectionGate):
+    """A projection gate whose step score is ``KL(p'_j || p*_j)`` of diagonal Gaussians (FUT, BICHO).
+
+    A subclass names the plan's entries it compares with in :attr:`plan_keys`
+    (key names of the mean and the std, ``[*B, H, D]``) and returns the
+    projection's matching moments from :meth:`projected`. The KL is summed
+    over the ``D`` dims.
+
+    Further options:
+
+    * ``direction``: ``"forward"`` is ``KL(p' || p*)`` as the paper writes
+      it; ``"reverse"`` is ``KL(p* || p')``.
+    * ``floor``: what is added to both variances before the KL, so that a
+      zero std gives a large finite divergence instead of a division by zero.
+      ``"absolute"``: ``var_floor``. ``"relative"``: ``var_floor`` times the
+      plan's mean variance over its ``H`` steps (per row and dim, never below
+      ``1e-30``), which makes the score independent of the units.
+
+    Args:
+        beta, lookahead, planner, particles, reduce, align, window: see
+            :class:`ProjectionGate`.
+        direction: ``"forward"`` or ``"reverse"``.
+        floor: ``"absolute"`` or ``"relative"``.
+        var_floor: ``> 0``, the floor (absolute) or its ratio (relative).
+    """
+
+    plan_keys: tuple[str, str] = ()
+
+    def __init__(self, beta: float, lookahead: int, *, direction: str = "forward", floor: str = "absolute",
+                 var_floor: float = 1e-6, **options):
+        super().__init__(beta, lookahead, **options)
+        name = type(self).__name__
+        self.direction = _choice(name, "direction", direction, DIRECTIONS)
+        self.floor = _choice(name, "floor", floor, FLOORS)
+        if not var_floor > 0:
+            raise ValueError(f"{name}: var_floor must be > 0, got {var_floor}")
+        self.var_floor = float(var_floor)
+
+    def projected(self, im: Imagination) -> tuple[torch.Tensor, torch.Tensor]:
+        """The projection's mean and variance over the window, each ``[N, L, D]``."""
+        raise NotImplementedError(f"{type(self).__name__} must implement projected(im)")
+
+    def compare(self, td, im: Imagination, ref: torch.Tensor):
+        """``(p_loc, p_var, q_loc, q_var, floor)``: projection and plan over the window, ``[N, L, D]``.
+
+        ``floor`` broadcasts against them (a float or ``[N, 1, D]``).
+        """
+        loc_name, scale_name = self.plan_keys
+        scale = td.get(self.keys[scale_name])
+        q_loc = gather_steps(td.get(self.keys[loc_name]), ref)
+        q_var = gather_steps(scale, ref).square()
+        p_loc, p_var = self.projected(im)
+        if self.floor == "absolute":
+            floor = self.var_floor
+        else:
+            floor = (self.var_floor * scale.square().mean(1, keepdim=True)).clamp_min(1e-30)
+        return p_loc, p_var, q_loc.to(p_loc), q_var.to(p_var), floor
+
+    def step_kl(self, p_loc, p_var, q_loc, q_var, floor) -> torch.Tensor:
+        """The floored per-step KL in the gate's direction, summed over dims: ``[N, L]``."""
+        p_var, q_var = p_var + floor, q_var + floor
+        if self.direction == "forward":
+            return gaussian_kl(p_loc, p_var, q_loc, q_var).sum(-1)
+        return gaussian_kl(q_loc, q_var, p_loc, p_var).sum(-1)
+
+    def step_scores(self, td, im, window):
+        return self.step_kl(*self.compare(td, im, window.ref))
+
+    def extra_repr(self) -> str:
+        return (super().extra_repr() + f", direction={self.direction!r}, floor={self.floor!r}, "
+                f"var_floor={self.var_floor}")

@@ -2,7 +2,8 @@
 
 A gate spec is ``name`` or ``name:param=value,param=value``, e.g.
 ``nskip:n=3``, ``fsa:c=0.5``, ``cb:c=0.5``, ``fut:beta=4,lookahead=1``,
-``bicho:beta=64,lookahead=10``. ``baseline`` is PETS (``nskip:n=0``).
+``bicho:beta=64,lookahead=10``, ``gap:beta=0.5,lookahead=25``. ``baseline`` is
+PETS (``nskip:n=0``).
 """
 from __future__ import annotations
 
@@ -14,10 +15,12 @@ from .cb import CB
 from .fsa import FSA
 from .fut import FUT
 from .n_skip import NSkip
+from .return_gap import ReturnGap
 
 __all__ = ["GATES", "register_gate", "make_gate", "parse_gate_spec", "gate_label"]
 
-GATES: dict[str, type[ReplanGate]] = {"nskip": NSkip, "fsa": FSA, "cb": CB, "fut": FUT, "bicho": BICHO}
+GATES: dict[str, type[ReplanGate]] = {"nskip": NSkip, "fsa": FSA, "cb": CB, "fut": FUT, "bicho": BICHO,
+                                    "gap": ReturnGap}
 
 
 def register_gate(name: str, cls: type[ReplanGate]) -> type[ReplanGate]:
@@ -71,11 +74,24 @@ def make_gate(spec: str | tuple[str, dict], **overrides) -> ReplanGate:
         raise KeyError(f"unknown gate {name!r}; known gates: {sorted(GATES) + ['baseline']}")
     cls = GATES[name]
     params.update(overrides)
-    accepted = [p for p in inspect.signature(cls.__init__).parameters if p != "self"]
+    accepted = _accepted_params(cls)
     unknown = sorted(set(params) - set(accepted))
     if unknown:
         raise TypeError(f"gate {name!r} takes {accepted}, got unknown {unknown}")
     return cls(**params)
+
+
+def _accepted_params(cls: type) -> list[str]:
+    """Keyword names ``cls(...)`` accepts, following ``**options`` up to the base classes."""
+    names: list[str] = []
+    for klass in cls.__mro__:
+        if "__init__" not in vars(klass):
+            continue
+        params = inspect.signature(klass.__init__).parameters.values()
+        names += [p.name for p in params if p.name != "self" and p.kind not in (p.VAR_KEYWORD, p.VAR_POSITIONAL)]
+        if not any(p.kind == p.VAR_KEYWORD for p in params):
+            break
+    return list(dict.fromkeys(names))
 
 
 def gate_label(spec: str | tuple[str, dict]) -> str:
@@ -91,7 +107,7 @@ def gate_label(spec: str | tuple[str, dict]) -> str:
     if name in ("fsa", "cb"):
         extra = "".join(f",{k}={v}" for k, v in p.items() if k != "c")
         return f"{name.upper()}{float(p.get('c', 0)):.2f}{extra}"
-    if name in ("fut", "bicho"):
+    if name in ("fut", "bicho", "gap"):
         extra = "".join(f",{k}={v}" for k, v in p.items() if k not in ("beta", "lookahead"))
         return f"{name.upper()}{int(p.get('lookahead', 1)):02d}β{p.get('beta', 0):g}{extra}"
     return name + "".join(f",{k}={v}" for k, v in p.items())

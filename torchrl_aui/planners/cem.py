@@ -103,6 +103,7 @@ class CEMPlanner(MPCPlannerBase):
             "obs_scale": K.PLAN_OBS_SCALE,
             "obs_epistemic": K.PLAN_OBS_EPISTEMIC,
             "obs_aleatoric": K.PLAN_OBS_ALEATORIC,
+            "obs_model_scale": K.PLAN_OBS_MODEL_SCALE,
             "reward_loc": K.PLAN_REWARD_LOC,
             "reward_scale": K.PLAN_REWARD_SCALE,
         }
@@ -128,7 +129,7 @@ class CEMPlanner(MPCPlannerBase):
         self.out_keys = [self.action_key] + [
             self._keys[k]
             for k in ("plan_action", "plan_step", "obs_loc", "obs_scale", "obs_epistemic",
-                      "obs_aleatoric", "reward_loc", "reward_scale")
+                      "obs_aleatoric", "obs_model_scale", "reward_loc", "reward_scale")
         ]
 
     # ------------------------------------------------------------ components
@@ -161,7 +162,7 @@ class CEMPlanner(MPCPlannerBase):
         H, A, O = self.horizon, self.model.action_dim, self.model.obs_dim
         shapes = {
             "plan_action": (H, A), "obs_loc": (H, O), "obs_scale": (H, O),
-            "obs_epistemic": (H, O), "obs_aleatoric": (H, O),
+            "obs_epistemic": (H, O), "obs_aleatoric": (H, O), "obs_model_scale": (H, O),
             "reward_loc": (H, 1), "reward_scale": (H, 1),
         }
         specs = {self._keys[k]: Unbounded(shape=s) for k, s in shapes.items()}
@@ -255,7 +256,8 @@ class CEMPlanner(MPCPlannerBase):
         self.counters["model_rows"] += plan.shape[0] * self.particles * plan.shape[1]
         H = plan.shape[1]
         for name, value in (("obs_loc", im.obs_loc), ("obs_scale", im.obs_var),
-                            ("obs_epistemic", im.obs_epistemic), ("obs_aleatoric", im.obs_aleatoric)):
+                            ("obs_epistemic", im.obs_epistemic), ("obs_aleatoric", im.obs_aleatoric),
+                            ("obs_model_scale", im.obs_model_var)):
             value = value[:, 0] if name == "obs_loc" else value[:, 0].sqrt()
             td.set(self._keys[name], value.reshape(*batch, H, -1))
         td.set(self._keys["reward_loc"], im.reward_loc[:, 0].reshape(*batch, H, 1))

@@ -35,6 +35,10 @@ class Imagination:
     (reward): ``obs_loc``/``obs_var`` are the moments of the particle mixture,
     split into ``obs_epistemic`` (variance of the per-member means) and
     ``obs_aleatoric`` (the rest, i.e. the average within-member variance).
+    ``obs_model_var`` is the ensemble's own predicted variance of that step,
+    averaged over members and particles: unlike the mixture variance it does
+    not include the spread of the particles, so it does not accumulate along
+    the horizon.
     """
 
     returns: torch.Tensor
@@ -43,6 +47,7 @@ class Imagination:
     obs_var: torch.Tensor | None = None
     obs_epistemic: torch.Tensor | None = None
     obs_aleatoric: torch.Tensor | None = None
+    obs_model_var: torch.Tensor | None = None
     reward_loc: torch.Tensor | None = None
     reward_var: torch.Tensor | None = None
 
@@ -133,7 +138,8 @@ def imagine(
         var = vars_.view(E, H, N, K, m, O)
         rew = r.transpose(0, 1).contiguous().view(E, H, N, K, m)
         mix_loc = loc.mean(dim=(0, 4))
-        total_var = var.mean(dim=(0, 4)) + loc.var(dim=(0, 4), unbiased=False)
+        model_var = var.mean(dim=(0, 4))
+        total_var = model_var + loc.var(dim=(0, 4), unbiased=False)
         member_loc = loc.mean(dim=4)  # [E, H, N, K, O]
         epistemic = member_loc.var(dim=0, unbiased=False)
         aleatoric = (total_var - epistemic).clamp_min(0.0)
@@ -145,6 +151,7 @@ def imagine(
         out.obs_var = nk_first(total_var)
         out.obs_epistemic = nk_first(epistemic)
         out.obs_aleatoric = nk_first(aleatoric)
+        out.obs_model_var = nk_first(model_var)
         out.reward_loc = nk_first(rew.mean(dim=(0, 4)))
         out.reward_var = nk_first(rew.var(dim=(0, 4), unbiased=False))
     return out

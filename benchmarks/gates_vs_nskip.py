@@ -1,0 +1,261 @@
+"""The comparison that decides: gates at calibrated replanning rates against N-Skip at the same rate.
+
+    python benchmarks/gates_vs_nskip.py --checkpoint runs/exp1_model/h200/checkpoint_ep25.pt \\
+        --planner population=200,elites=20,iterations=5,particles=10 \\
+        --gates "bicho:lookahead=20,align=plan_start,reduce=mean" "gap:lookahead=25" \\
+        --targets 0.4 0.3 0.2 0.15 0.1 --paper "bicho:beta=64,lookahead=20" "fut:beta=4,lookahead=1" \\
+        --seeds 10 --workers 2 --out docs/results/gates_vs_nskip_cartpole
+
+Three phases, each resumable (finished work is appended to a jsonl file in
+``--out`` and skipped when the command is run again):
+
+1. **Calibration.** For every gate family (a spec without its threshold) and
+   target rate, :func:`~torchrl_aui.gates.calibrate_threshold` picks the
+   threshold on ``--calibration-episodes`` episodes per iteration drawn from
+   seed ``--calibration-seed``; no reward is looked at
+   (``calibration.jsonl``).
+2. **Episodes.** PETS, N-Skip for every ``--nskip`` n, each calibrated gate
+   and each ``--paper`` spec run on the same ``--seeds`` episodes (env seeds
+   10000 + k, as ``examples/exp1.py``; ``episodes.jsonl``).
+3. **Report.** Every gate row is compared with N-Skip at its own mean
+   replanning rate, interpolated between the two N-Skip settings around it,
+   paired by seed, with Student's t interval on the mean difference
+   (:func:`torchrl_aui.analysis.paired_vs_nskip`). Writes ``table.csv``,
+   ``table.md`` and ``reward_vs_rate.png``.
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import multiprocessing as mp
+import sys
+from collections import defaultdict
+from pathlib import Path
+
+import torch
+from tqdm import tqdm
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "examples"))
+from exp1 import _load, parse_planner, run_episode  # noqa: E402
+from paper_tables import PAPER  # noqa: E402
+
+from torchrl_aui.analysis import paired_vs_nskip  # noqa: E402
+from torchrl_aui.factory import make_planner  # noqa: E402
+from torchrl_aui.gates import GATES, calibrate_threshold, gate_label, make_gate, parse_gate_spec  # noqa: E402
+from torchrl_aui.tasks import make_env  # noqa: E402
+
+COLUMNS = ("method", "target_rate", "seeds", "replan_rate", "reward_mean", "reward_std", "nskip_reward_mean",
+           "diff_mean", "diff_ci_low", "diff_ci_high", "threshold", "nskip_rates", "label")
+
+
+def with_threshold(family: str, value) -> str:
+    """``family`` (a spec without its threshold) with the threshold set: a full gate spec."""
+    name, params = parse_gate_spec(family)
+    params = {GATES[name].threshold_name: value, **params}
+    return name + ":" + ",".join(f"{k}={v}" for k, v in params.items())
+
+
+def calibrate(checkpoint: str, family: str, target: float, planner_cfg: dict, episodes: int, iterations: int,
+              seed: int, initial: float) -> dict:
+    """One (family, target) calibration; returns its record."""
+    torch.set_num_threads(1)
+    w = _load(checkpoint)
+    preset = w["preset"].replace(**planner_cfg)
+    planner = make_planner(w["task"], w["model"], preset)
+    name, params = parse_gate_spec(family)
+    thr = GATES[name].threshold_name
+    res = calibrate_threshold(make_env(w["task"]), planner, lambda v: make_gate((name, {**params, thr: v})),
+                              target, initial=initial, steps=preset.task_horizon, episodes=episodes,
+                              iterations=iterations, tol=0.02, seed=seed)
+    value = float(f"{res.threshold:.4g}")
+    return {"family": family, "target": target, "threshold": value, "calibration_rate": res.rate,
+            "episodes": episodes, "history": res.history, "spec": with_threshold(family, value)}
+
+
+def _calibrate_star(args):
+    return calibrate(*args)
+
+
+def _episode_star(args):
+    return run_episode(*args)
+
+
+def _pool_map(fn, tasks, workers):
+    if workers > 1 and len(tasks) > 1:
+        pool = mp.get_context("spawn").Pool(workers)
+        try:
+            yield from pool.imap_unordered(fn, tasks)
+        finally:
+            pool.close()
+            pool.join()
+    else:
+        yield from map(fn, tasks)
+
+
+def _read(path: Path) -> list[dict]:
+    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()] if path.exists() else []
+
+
+def report(out: Path, calibrations: list[dict], episodes: list[dict], paper_specs: list[str],
+           nskip_specs: list[str], task_name: str) -> list[dict]:
+    """The CSV, markdown table and figure from the finished episodes; returns the rows."""
+    by_spec = defaultdict(list)
+    for e in episodes:
+        by_spec[e["spec"]].append(e)
+    nskip = [e for s in ["baseline", *nskip_specs] for e in by_spec[s]]
+    rows = []
+
+    def row(method, target, spec, threshold):
+        eps = by_spec.get(spec)
+        if not eps:
+            return
+        cmp = paired_vs_nskip(eps, nskip)
+        rows.append({"method": method, "target_rate": target, "threshold": threshold, "label": gate_label(spec),
+                     **{k: v for k, v in cmp.items() if k != "nskip_between"},
+                     "nskip_rates": "{:.3f}-{:.3f}".format(*cmp["nskip_between"])})
+
+    row("baseline", 1.0, "baseline", "")
+    for c in sorted(calibrations, key=lambda c: (c["family"], -c["target"])):
+        row(c["family"], c["target"], c["spec"], c["threshold"])
+    for spec in paper_specs:
+        name, params = parse_gate_spec(spec)
+        row(spec + " (paper)", "", spec, params.get(GATES[name].threshold_name, ""))
+    with open(out / "table.csv", "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(COLUMNS))
+        w.writeheader()
+        w.writerows(rows)
+    fmt = lambda v: f"{v:.3f}" if isinstance(v, float) else str(v)  # noqa: E731
+    md = ["| method | target | β / c | seeds | rate | reward | N-Skip at that rate | difference [95 % CI] |",
+          "|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        md.append(f"| {r['method']} | {fmt(r['target_rate'])} | {r['threshold']} | {r['seeds']} | "
+                  f"{r['replan_rate']:.3f} | {r['reward_mean']:.1f} ± {r['reward_std']:.1f} | "
+                  f"{r['nskip_reward_mean']:.1f} | {r['diff_mean']:+.1f} [{r['diff_ci_low']:+.1f}, "
+                  f"{r['diff_ci_high']:+.1f}] |")
+    (out / "table.md").write_text("\n".join(md) + "\n")
+    plot(out, rows, by_spec, nskip_specs, PAPER.get(task_name, {}))
+    return rows
+
+
+def plot(out: Path, rows: list[dict], by_spec: dict, nskip_specs: list[str], paper: dict) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    fig, ax = plt.subplots(figsize=(7.5, 4.8))
+    pts = []
+    for spec in ["baseline", *nskip_specs]:
+        eps = by_spec.get(spec)
+        if eps:
+            pts.append((np.mean([e["replans"] / e["steps"] for e in eps]), np.mean([e["reward"] for e in eps]),
+                        np.std([e["reward"] for e in eps])))
+    pts.sort()
+    if pts:
+        x, y, s = map(np.array, zip(*pts))
+        ax.plot(x * 100, y, "k--s", ms=4, label="N-Skip (ours)")
+        ax.fill_between(x * 100, y - s, y + s, color="k", alpha=0.08)
+    families = defaultdict(list)
+    for r in rows:
+        if r["method"] != "baseline":
+            families[r["method"]].append(r)
+    for fam, rs in families.items():
+        rs.sort(key=lambda r: r["replan_rate"])
+        marker = "*" if fam.endswith("(paper)") else "o"
+        ax.errorbar([r["replan_rate"] * 100 for r in rs], [r["reward_mean"] for r in rs],
+                    yerr=[r["reward_std"] for r in rs], marker=marker, ms=6 if marker == "*" else 4, capsize=2,
+                    label=fam, ls="-" if len(rs) > 1 else "none")
+    pn = sorted((v[3], v[0]) for k, v in paper.items() if k.startswith(("NSKIP", "Baseline")))
+    if pn:
+        ax.plot([p[0] * 100 for p in pn], [p[1] for p in pn], ":", color="gray", marker="s", ms=3,
+                label="N-Skip (paper)")
+    for key in ("FUT01β4", "BICHO20β64"):
+        if key in paper:
+            ax.plot(paper[key][3] * 100, paper[key][0], "P", ms=9, color="gray", mfc="none")
+            ax.annotate(f"{key} (paper)", (paper[key][3] * 100, paper[key][0]), fontsize=7,
+                        xytext=(4, -10), textcoords="offset points")
+    ax.set_xscale("log")
+    ax.set_xticks([5, 10, 15, 20, 30, 40, 50, 100])
+    ax.set_xticklabels(["5", "10", "15", "20", "30", "40", "50", "100"])
+    ax.set_xlabel("replanning rate [% of steps] (log)")
+    ax.set_ylabel("episode reward (mean ± std over paired seeds)")
+    ax.set_title("gates at calibrated rates against N-Skip")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=6.5, loc="lower right")
+    fig.tight_layout()
+    fig.savefig(out / "reward_vs_rate.png", dpi=120)
+    plt.close(fig)
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--checkpoint", required=True)
+    p.add_argument("--planner", default=None, help="planner sizes replacing the checkpoint preset's")
+    p.add_argument("--gates", nargs="*", default=[], help="gate families: specs without their threshold")
+    p.add_argument("--targets", type=float, nargs="+", default=[0.4, 0.3, 0.2, 0.15, 0.1])
+    p.add_argument("--paper", nargs="*", default=[], help="full gate specs run as they are (the paper's rows)")
+    p.add_argument("--nskip", type=int, nargs="+", default=[1, 2, 3, 4, 5, 6, 7, 8, 9, 11, 14])
+    p.add_argument("--seeds", type=int, default=10, help="episodes per setting")
+    p.add_argument("--first-seed", type=int, default=0,
+                   help="episode seeds are first-seed .. first-seed + seeds - 1 (env seed 10000 + seed)")
+    p.add_argument("--calibration-episodes", type=int, default=4)
+    p.add_argument("--calibration-iterations", type=int, default=5)
+    p.add_argument("--calibration-seed", type=int, default=0)
+    p.add_argument("--initial", type=float, default=1.0, help="first threshold tried by every calibration")
+    p.add_argument("--workers", type=int, default=1)
+    p.add_argument("--out", default="runs/gates_vs_nskip")
+    args = p.parse_args(argv)
+    torch.set_num_threads(1)
+    planner_cfg = parse_planner(args.planner)
+    for family in [*args.gates, *args.paper]:
+        if parse_gate_spec(family)[0] == "fsa":
+            raise SystemExit("FSA needs its error distribution: compare it with examples/exp1.py")
+    for family in args.gates:
+        make_gate(with_threshold(family, args.initial))  # fail early on a bad spec
+    for spec in args.paper:
+        make_gate(spec)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    config = {"checkpoint": args.checkpoint, "planner": planner_cfg}
+    cfg_path = out / "config.json"
+    if cfg_path.exists() and json.loads(cfg_path.read_text()) != config:
+        raise SystemExit(f"{out} holds results of {cfg_path.read_text()}; use another --out for {config}")
+    cfg_path.write_text(json.dumps(config))
+
+    cal_log = out / "calibration.jsonl"
+    calibrations = _read(cal_log)
+    done = {(c["family"], c["target"]) for c in calibrations}
+    todo = [(args.checkpoint, fam, t, planner_cfg, args.calibration_episodes, args.calibration_iterations,
+             args.calibration_seed, args.initial) for fam in args.gates for t in args.targets if (fam, t) not in done]
+    with open(cal_log, "a") as f:
+        for rec in tqdm(_pool_map(_calibrate_star, todo, args.workers), total=len(todo), desc="calibration"):
+            calibrations.append(rec)
+            f.write(json.dumps(rec) + "\n")
+            f.flush()
+            tqdm.write(f"{rec['family']} target {rec['target']:.2f}: {rec['spec']} rate {rec['calibration_rate']:.3f}")
+
+    nskip_specs = [f"nskip:n={n}" for n in args.nskip]
+    wanted = [c["spec"] for c in calibrations if c["family"] in args.gates and c["target"] in args.targets]
+    specs = list(dict.fromkeys(["baseline", *nskip_specs, *wanted, *args.paper]))
+    ep_log = out / "episodes.jsonl"
+    episodes = _read(ep_log)
+    have = {(e["spec"], e["seed"]) for e in episodes}
+    seeds = range(args.first_seed, args.first_seed + args.seeds)
+    todo = [(args.checkpoint, s, seed, None, planner_cfg) for s in specs for seed in seeds if (s, seed) not in have]
+    with open(ep_log, "a") as f:
+        bar = tqdm(_pool_map(_episode_star, todo, args.workers), total=len(todo), desc="episodes")
+        for rec in bar:
+            episodes.append(rec)
+            f.write(json.dumps(rec) + "\n")
+            f.flush()
+            bar.set_postfix_str(f"{rec['label']} seed {rec['seed']}: {rec['reward']:.1f}, {rec['replans']} replans")
+    chosen = [c for c in calibrations if c["family"] in args.gates and c["target"] in args.targets]
+    report(out, chosen, [e for e in episodes if e["spec"] in specs and e["seed"] in seeds], args.paper,
+           nskip_specs, _load(args.checkpoint)["task"].name)
+    print((out / "table.md").read_text())
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,118 @@
+"""Open-loop prediction error of trained models against the number of steps predicted ahead.
+
+    python benchmarks/open_loop_error.py --checkpoints runs/exp1_model/h200/checkpoint_ep*.pt \\
+        --out docs/results/exp1_model
+
+Collects ``--episodes`` real PETS episodes once (``cpu`` planner, the last
+checkpoint's model, env seeds 30000 + k; saved to ``test_episodes.pt`` and
+reused), then, for every checkpoint and every start step ``t`` of those
+episodes, rolls the model out open loop through the actions that were really
+executed (TS-inf, ``--particles`` particles) and measures
+``||s_{t+k} - mean prediction||`` for ``k = 1 .. H``. This is the error a plan
+executed for ``k`` steps without replanning would make if its actions were the
+executed ones, measured on the same transitions for every model. Writes
+``open_loop_error.csv`` and ``open_loop_error.png``.
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+from pathlib import Path
+
+import torch
+
+from torchrl_aui.factory import make_planner
+from torchrl_aui.gated import GatedPlanner
+from torchrl_aui.gates import NSkip
+from torchrl_aui.planners import imagine
+from torchrl_aui.tasks import make_env
+from torchrl_aui.training import load_pretrained
+
+
+def collect(checkpoint: str, episodes: int) -> dict:
+    task, preset, model, _ = load_pretrained(checkpoint)
+    policy = GatedPlanner(make_planner(task, model, preset), NSkip(0))
+    obs, act, nxt = [], [], []
+    for k in range(episodes):
+        env = policy.prepare_env(make_env(task))
+        env.set_seed(30_000 + k)
+        torch.manual_seed(30_000 + k)
+        td = env.rollout(preset.task_horizon, policy=policy)
+        obs.append(td["observation"])
+        act.append(td["action"])
+        nxt.append(td["next", "observation"])
+        print(f"test episode {k}: reward {float(td['next', 'reward'].sum()):.1f}", flush=True)
+    return {"observation": torch.stack(obs), "action": torch.stack(act), "next_observation": torch.stack(nxt)}
+
+
+@torch.no_grad()
+def open_loop_errors(checkpoint: str, data: dict, particles: int) -> torch.Tensor:
+    """``[starts, H]`` errors of ``checkpoint``'s model on ``data``'s episodes."""
+    task, preset, model, _ = load_pretrained(checkpoint)
+    H = preset.plan_horizon
+    obs, act, nxt = data["observation"], data["action"], data["next_observation"]
+    E, T = obs.shape[:2]
+    starts = [(e, t) for e in range(E) for t in range(T - H + 1)]
+    s0 = torch.stack([obs[e, t] for e, t in starts])
+    actions = torch.stack([act[e, t:t + H] for e, t in starts]).unsqueeze(1)
+    truth = torch.stack([nxt[e, t:t + H] for e, t in starts])
+    torch.manual_seed(0)
+    im = imagine(model, task.reward_fn, s0, actions, particles, termination_fn=task.termination_fn, stats=True)
+    return (im.obs_loc[:, 0] - truth).norm(dim=-1)
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--checkpoints", nargs="+", required=True)
+    p.add_argument("--episodes", type=int, default=3)
+    p.add_argument("--particles", type=int, default=20)
+    p.add_argument("--out", default="runs/open_loop_error")
+    args = p.parse_args(argv)
+    torch.set_num_threads(1)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    data_path = out / "test_episodes.pt"
+    if data_path.exists():
+        data = torch.load(data_path, weights_only=True)
+    else:
+        data = collect(args.checkpoints[-1], args.episodes)
+        torch.save(data, data_path)
+    rows, curves = [], {}
+    for ckpt in args.checkpoints:
+        err = open_loop_errors(ckpt, data, args.particles)
+        name = Path(ckpt).parent.name + "/" + Path(ckpt).stem
+        curves[name] = err
+        for k in range(err.shape[1]):
+            rows.append({"checkpoint": name, "steps_ahead": k + 1, "mean": float(err[:, k].mean()),
+                         "median": float(err[:, k].median()), "p90": float(err[:, k].quantile(0.9))})
+    with open(out / "open_loop_error.csv", "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6.5, 4))
+    for name, err in curves.items():
+        k = torch.arange(1, err.shape[1] + 1)
+        ax.plot(k, err.mean(0), marker=".", label=f"{name} (mean)")
+    ax.set_yscale("log")
+    ax.set_xlabel("steps predicted open loop")
+    ax.set_ylabel("||s - predicted mean||")
+    ax.set_title(f"open-loop prediction error on {data['observation'].shape[0]} real PETS episodes")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(out / "open_loop_error.png", dpi=120)
+    plt.close(fig)
+    print("| checkpoint | " + " | ".join(f"k={k}" for k in (1, 3, 5, 10, 15, 20, 25)) + " |")
+    print("|---|" + "---|" * 7)
+    for name, err in curves.items():
+        m = err.mean(0)
+        print(f"| {name} | " + " | ".join(f"{m[k - 1]:.3f}" for k in (1, 3, 5, 10, 15, 20, 25) if k <= len(m)) + " |")
+
+
+if __name__ == "__main__":
+    main()

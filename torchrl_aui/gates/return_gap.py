@@ -1,0 +1,74 @@
+"""ReturnGap: does the rest of the plan, re-projected from the real state, still earn what it should?"""
+from __future__ import annotations
+
+from .base import gather_steps
+from .projection import ProjectionGate, _choice
+
+__all__ = ["ReturnGap", "REFERENCES"]
+
+REFERENCES = ("plan", "planned_state")
+
+
+class ReturnGap(ProjectionGate):
+    """Replans when the re-projected reward of the remaining plan falls short of a reference.
+
+    Not one of the paper's gates: it is designed from what FUT and BICHO were
+    measured to do on PETS Cartpole (docs/results.md). Both compare
+    distributions by a KL, whose scale comes from the plan's variances: FUT's
+    grows with plan age by construction, and BICHO's explodes where the
+    predicted reward is nearly certain and vanishes where the reward is flat.
+    ReturnGap asks the question replanning answers, in reward units: after
+    each executed step the remaining actions are re-projected from the real
+    state (as for FUT and BICHO), and the score is the reference's mean reward
+    minus the re-projection's, reduced over the window. The plan is kept
+    while the shortfall is ``< beta``; a real state that does better than the
+    reference (a negative score) keeps it.
+
+    ``reference`` chooses what the re-projection is held against:
+
+    * ``"plan"``: the rewards the plan imagined when it was made (at the steps
+      ``align`` picks). They come from the particle mixture ``i`` steps deep,
+      which is wider than the re-projection and, where the reward is concave,
+      lower: the shortfall is then biased towards keeping old plans.
+    * ``"planned_state"``: the same remaining actions re-projected from the
+      state the plan expected to be in now (its mean, ``plan.obs.loc[i - 1]``),
+      with the same particle count: the shortfall is the reward the deviation
+      of the real state from the plan costs, by the model's own account.
+      Twice the gate's model rows; ``align`` is ignored.
+
+    ``beta`` is in the task's reward units per window (``reduce="sum"``) or
+    per step (``"mean"``). The window and reduction options are
+    :class:`~torchrl_aui.gates.ProjectionGate`'s; ``lookahead=H`` compares the
+    whole rest of the plan.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl_aui.models import ProbabilisticEnsemble
+        >>> from torchrl_aui.planners import CEMPlanner, EnsembleModelEnv
+        >>> model = ProbabilisticEnsemble(3, 1, ensemble_size=2, hidden=8, num_layers=1)
+        >>> env = EnsembleModelEnv(model, lambda o, a, n: -n.square().sum(-1), -torch.ones(1),
+        ...                        torch.ones(1), particles=4)
+        >>> planner = CEMPlanner(env, planning_horizon=6, population=8, elites=2, iterations=1)
+        >>> td = planner(TensorDict({"observation": torch.zeros(2, 3)}, [2]))
+        >>> td["plan", "step"] += 1  # one step of the plan was executed
+        >>> gate = ReturnGap(beta=1e3, lookahead=6, planner=planner, reference="planned_state")
+        >>> gate(td)["gate", "replan"].squeeze(-1).tolist()
+        [False, False]
+    """
+
+    def __init__(self, beta: float, lookahead: int, *, reference: str = "plan", **options):
+        super().__init__(beta, lookahead, **options)
+        self.reference = _choice(type(self).__name__, "reference", reference, REFERENCES)
+        self.required = ("observation", "plan_action", "reward_loc" if reference == "plan" else "obs_loc")
+
+    def step_scores(self, td, im, window):
+        if self.reference == "plan":
+            expected = gather_steps(td.get(self.keys["reward_loc"]), window.ref)[..., 0].to(im.reward_loc)
+        else:
+            start = self.executed(td, "obs_loc", window.step).to(window.actions)
+            expected = self.project(start, window.actions).reward_loc[:, 0]
+        return expected - im.reward_loc[:, 0]
+
+    def extra_repr(self) -> str:
+        return super().extra_repr() + f", reference={self.reference!r}"
