@@ -149,3 +149,31 @@ def test_exp1_model_stages_and_open_loop_error(tmp_path, capsys):
     assert {r["checkpoint"] for r in rows} == {f"{tmp_path.name}/checkpoint_ep1", f"{tmp_path.name}/checkpoint_ep2"}
     assert len(rows) == 2 * 8 and all(float(r["mean"]) >= 0 for r in rows)  # plan horizon 8
     assert (out / "test_episodes.pt").exists() and (out / "open_loop_error.png").exists()
+
+
+def test_gate_readings_scores_every_reading_on_the_same_plans(checkpoint, tmp_path):
+    import csv
+
+    bench = _load_benchmark("gate_readings")
+    readings = ["fut:lookahead=1", "fut:lookahead=1,scale=model", "gap:lookahead=8,reference=planned_state"]
+    bench.main(["--checkpoint", checkpoint, "--control", "nskip:n=3", "--readings", *readings, "--seeds", "1",
+                "--paper", "fut:lookahead=1=0.5,5", "--out", str(tmp_path)])
+    rows = list(csv.DictReader(open(tmp_path / "readings.csv")))
+    assert {r["reading"] for r in rows} == set(readings)
+    assert {int(r["age"]) for r in rows} == {1, 2, 3, 4}  # N-Skip(3) judges ages 1..4 (4 replans)
+    n = {(r["reading"], r["age"]) : int(r["n"]) for r in rows}
+    assert len({n[(r, "1")] for r in readings}) == 1  # every reading scored the same rows
+    betas = list(csv.DictReader(open(tmp_path / "beta_for_rate.csv")))
+    assert [b["reading"] for b in betas] == readings
+    assert "estimated rates of fut:lookahead=1" in (tmp_path / "beta_for_rate.md").read_text()
+
+
+def test_rate_estimate_from_plan_scores():
+    bench = _load_benchmark("gate_readings")
+    plans = [[{"r": 0.1}, {"r": 0.5}, {"r": 2.0}], [{"r": 3.0}, {"r": 3.0}, {"r": 3.0}]]
+    # beta 1: the first plan is kept for 2 steps and judged out at age 3, the second at age 1
+    assert bench.rate_at(plans, "r", 1.0, cap=4) == 2 / (3 + 1)
+    assert bench.rate_at(plans, "r", 10.0, cap=4) == 2 / 8  # never reached: the controller's cap
+    assert bench.rate_at(bench.plans_from_log([(1, {"r": 0}), (2, {"r": 0}), (1, {"r": 0})]), "r", 1, 3) == 2 / 6
+    beta = bench.beta_for_rate(plans, "r", 2 / (3 + 1), cap=4)
+    assert 0.5 < beta <= 2.0
