@@ -102,6 +102,7 @@ def run_episode(checkpoint: str, spec: str, seed: int, fsa_errors: str | None, p
         "plan_time": policy.counters["plan_time"], "gate_time": policy.counters["gate_time"],
         "gate_model_rows": policy.counters["gate_model_rows"], "plan_model_rows": policy.counters["plan_model_rows"],
         "replanned": "".join("1" if x else "0" for x in replanned), "score": scores,
+        "rewards": [round(x, 4) for x in td["next", "reward"].reshape(-1).tolist()],
         "err_sum": err_sum.tolist(), "err_cnt": err_cnt.tolist(),
         "err_min": [x if x != float("inf") else None for x in err_min.tolist()],
     }

@@ -466,3 +466,16 @@ def test_make_planner_rejects_mismatched_dims_naming_both():
         make_planner(task, model, particles=1)
     msg = str(err.value)
     assert "obs 5, action 2" in msg and "obs 4, action 1" in msg and "pets_cartpole" in msg
+
+
+def test_imagine_noise_groups_share_the_noise():
+    model = ProbabilisticEnsemble(3, 2, ensemble_size=2, hidden=8, num_layers=1)
+    obs = torch.randn(2, 3)
+    actions = torch.rand(2, 1, 5, 2)
+    same = imagine(model, _reward, torch.cat([obs, obs]), actions.repeat(2, 1, 1, 1), 4, stats=True, noise_groups=2)
+    torch.testing.assert_close(same.obs_loc[:2], same.obs_loc[2:], rtol=0, atol=0)
+    torch.testing.assert_close(same.returns[:2], same.returns[2:], rtol=0, atol=0)
+    apart = imagine(model, _reward, torch.cat([obs, obs]), actions.repeat(2, 1, 1, 1), 4, stats=True)
+    assert not torch.equal(apart.obs_loc[:2], apart.obs_loc[2:])
+    with pytest.raises(ValueError, match="must divide"):
+        imagine(model, _reward, obs, actions, 4, noise_groups=3)

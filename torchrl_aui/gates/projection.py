@@ -166,13 +166,16 @@ class ProjectionGate(ReplanGate):
             )
         return planner
 
-    def project(self, obs: torch.Tensor, actions: torch.Tensor) -> Imagination:
-        """Rolls ``actions [N, L, A]`` out from ``obs [N, O]``; per-step stats ``[N, 1, L, .]``."""
+    def project(self, obs: torch.Tensor, actions: torch.Tensor, *, noise_groups: int = 1) -> Imagination:
+        """Rolls ``actions [N, L, A]`` out from ``obs [N, O]``; per-step stats ``[N, 1, L, .]``.
+
+        ``noise_groups`` is passed to :func:`~torchrl_aui.planners.imagine`.
+        """
         planner = self._require_planner()
         model = planner.model
         P = self.particles
         im = imagine(model, planner.env.reward_fn, obs.to(model.device), actions.unsqueeze(1), P,
-                     termination_fn=planner.env.termination_fn, stats=True)
+                     termination_fn=planner.env.termination_fn, stats=True, noise_groups=noise_groups)
         self.counters["model_rows"] += actions.shape[0] * P * actions.shape[1]
         return im
 
@@ -184,12 +187,12 @@ class ProjectionGate(ReplanGate):
             return left.clamp(max=self.lookahead)
         return torch.minimum(left, self.lookahead - step + 1).clamp(min=1)
 
-    def step_scores(self, td, im: Imagination, window: Window) -> torch.Tensor:
-        """The score of every window step ``[N, L]``.
+    def step_scores(self, td, obs: torch.Tensor, window: Window) -> torch.Tensor:
+        """The score of every window step ``[N, L]``; re-projects ``window.actions`` with :meth:`project`.
 
         Args:
             td: the ``[N]`` rows being evaluated.
-            im: the projection from the real state, per-step stats ``[N, 1, L, .]``.
+            obs: ``[N, O]`` the states actually reached.
             window: the steps compared (:class:`Window`).
         """
         raise NotImplementedError(f"{type(self).__name__} must implement step_scores(td, im, ref)")
@@ -205,8 +208,7 @@ class ProjectionGate(ReplanGate):
         future = (step.unsqueeze(-1) + j).clamp(max=H - 1)
         actions = gather_steps(plan, future)
         ref = future if self.align == "time" else j.expand_as(future)
-        window = Window(step, actions, ref, valid)
-        scores = self.step_scores(td, self.project(obs, actions), window)
+        scores = self.step_scores(td, obs, Window(step, actions, ref, valid))
         scores = scores.masked_fill(~torch.isfinite(scores), float("inf"))
         if self.reduce == "max":
             score = scores.masked_fill(~valid, float("-inf")).amax(-1)
@@ -286,7 +288,8 @@ class KLProjectionGate(ProjectionGate):
             return gaussian_kl(p_loc, p_var, q_loc, q_var).sum(-1)
         return gaussian_kl(q_loc, q_var, p_loc, p_var).sum(-1)
 
-    def step_scores(self, td, im, window):
+    def step_scores(self, td, obs, window):
+        im = self.project(obs, window.actions)
         return self.step_kl(*self.compare(td, im, window.ref))
 
     def extra_repr(self) -> str:

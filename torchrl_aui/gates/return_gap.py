@@ -1,6 +1,8 @@
 """ReturnGap: does the rest of the plan, re-projected from the real state, still earn what it should?"""
 from __future__ import annotations
 
+import torch
+
 from .base import gather_steps
 from .projection import ProjectionGate, _choice
 
@@ -32,9 +34,10 @@ class ReturnGap(ProjectionGate):
       lower: the shortfall is then biased towards keeping old plans.
     * ``"planned_state"``: the same remaining actions re-projected from the
       state the plan expected to be in now (its mean, ``plan.obs.loc[i - 1]``),
-      with the same particle count: the shortfall is the reward the deviation
-      of the real state from the plan costs, by the model's own account.
-      Twice the gate's model rows; ``align`` is ignored.
+      with the same particle count and the same noise (common random
+      numbers): the shortfall is the reward the deviation of the real state
+      from the plan costs, by the model's own account. Twice the gate's model
+      rows; ``align`` is ignored.
 
     ``beta`` is in the task's reward units per window (``reduce="sum"``) or
     per step (``"mean"``). The window and reduction options are
@@ -62,13 +65,14 @@ class ReturnGap(ProjectionGate):
         self.reference = _choice(type(self).__name__, "reference", reference, REFERENCES)
         self.required = ("observation", "plan_action", "reward_loc" if reference == "plan" else "obs_loc")
 
-    def step_scores(self, td, im, window):
+    def step_scores(self, td, obs, window):
         if self.reference == "plan":
-            expected = gather_steps(td.get(self.keys["reward_loc"]), window.ref)[..., 0].to(im.reward_loc)
-        else:
-            start = self.executed(td, "obs_loc", window.step).to(window.actions)
-            expected = self.project(start, window.actions).reward_loc[:, 0]
-        return expected - im.reward_loc[:, 0]
+            reached = self.project(obs, window.actions).reward_loc[:, 0]
+            return gather_steps(td.get(self.keys["reward_loc"]), window.ref)[..., 0].to(reached) - reached
+        planned = self.executed(td, "obs_loc", window.step).to(obs)
+        both = self.project(torch.cat([obs, planned]), window.actions.repeat(2, 1, 1), noise_groups=2)
+        reached, expected = both.reward_loc[:, 0].chunk(2)
+        return expected - reached
 
     def extra_repr(self) -> str:
         return super().extra_repr() + f", reference={self.reference!r}"

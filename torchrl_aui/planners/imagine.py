@@ -71,6 +71,7 @@ def imagine(
     *,
     termination_fn: Callable | None = None,
     stats: bool = False,
+    noise_groups: int = 1,
 ) -> Imagination:
     """Propagates ``particles`` TS-inf particles per candidate action sequence.
 
@@ -91,12 +92,18 @@ def imagine(
             batched and called like ``reward_fn``; rewards after a particle's
             first termination are not counted.
         stats: also return per-step state and reward distributions.
+        noise_groups: the ``N`` start states form this many equal, consecutive
+            groups whose particles draw the same noise (common random
+            numbers): the difference between two groups' rollouts of the same
+            actions is then due to their start states, not to sampling.
     """
     E = model.ensemble_size
     m = check_particles(particles, E)
     N, K, H, A = actions.shape
     O = obs.shape[-1]
     rows = N * K * m
+    if noise_groups < 1 or N % noise_groups:
+        raise ValueError(f"noise_groups ({noise_groups}) must divide the number of start states ({N})")
     # states[t, e, (n, k, j)] is particle j * E + e of candidate k of start n at step t
     states = obs.new_empty(H + 1, E, rows, O)
     states[0].view(E, N, K, m, O).copy_(obs.view(1, N, 1, 1, O).expand(E, N, K, m, O))
@@ -106,7 +113,12 @@ def imagine(
         locs = obs.new_empty(E, H, rows, O)
         vars_ = obs.new_empty(E, H, rows, O)
     for t in range(H):
-        nxt = states[t + 1].normal_()
+        nxt = states[t + 1]
+        if noise_groups > 1:
+            shared = nxt.view(E, noise_groups, rows // noise_groups, O)
+            shared[:, 1:].copy_(shared[:, :1].normal_().expand_as(shared[:, 1:]))
+        else:
+            nxt.normal_()
         if t == 0 and m > 1 and N * K >= _SHARED_START_MIN_ROWS:
             # all particles of a candidate start from the same state: predict once per candidate
             a0 = actions[:, :, 0].reshape(1, N * K, A).expand(E, N * K, A)
