@@ -183,17 +183,21 @@ def main(argv=None):
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(7, 4.5))
+    groups = defaultdict(list)
     for r in args.readings:
-        ages = sorted(by_age[r])
-        med = [float(np.median(by_age[r][a])) for a in ages]
-        ax.plot(ages, med, marker=".", label=r)
-    ax.set_yscale("symlog", linthresh=1e-3)
-    ax.set_xlabel("plan age [steps executed]")
-    ax.set_ylabel("median score")
-    ax.set_title(f"gate readings on the same plans ({args.control})")
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=6)
+        groups[r.partition(":")[0]].append(r)
+    fig, axes = plt.subplots(len(groups), 1, figsize=(9, 2.8 * len(groups)), squeeze=False)
+    for ax, (gate_name, readings) in zip(axes[:, 0], groups.items()):
+        for r in readings:
+            ages = sorted(by_age[r])
+            ax.plot(ages, [float(np.median(by_age[r][a])) for a in ages], marker=".",
+                    label=r.partition(":")[2] or "(defaults)")
+        ax.set_yscale("symlog", linthresh=1e-3)
+        ax.set_title(f"{gate_name}: median score on the same plans ({args.control})", fontsize=9)
+        ax.set_ylabel("median score")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=6, loc="upper left", bbox_to_anchor=(1.01, 1.0))
+    axes[-1, 0].set_xlabel("plan age [steps executed]")
     fig.tight_layout()
     fig.savefig(out / "scores_by_age.png", dpi=120)
     plt.close(fig)
