@@ -57,7 +57,7 @@ def with_threshold(family: str, value) -> str:
 
 
 def calibrate(checkpoint: str, family: str, target: float, planner_cfg: dict, episodes: int, iterations: int,
-              seed: int, initial: float) -> dict:
+              seed: int, initial: float, tol: float = 0.02) -> dict:
     """One (family, target) calibration; returns its record."""
     torch.set_num_threads(1)
     w = _load(checkpoint)
@@ -67,10 +67,10 @@ def calibrate(checkpoint: str, family: str, target: float, planner_cfg: dict, ep
     thr = GATES[name].threshold_name
     res = calibrate_threshold(make_env(w["task"]), planner, lambda v: make_gate((name, {**params, thr: v})),
                               target, initial=initial, steps=preset.task_horizon, episodes=episodes,
-                              iterations=iterations, tol=0.02, seed=seed)
+                              iterations=iterations, tol=tol, seed=seed)
     value = float(f"{res.threshold:.4g}")
     return {"family": family, "target": target, "threshold": value, "calibration_rate": res.rate,
-            "episodes": episodes, "history": res.history, "spec": with_threshold(family, value)}
+            "episodes": episodes, "initial": initial, "history": res.history, "spec": with_threshold(family, value)}
 
 
 def _calibrate_star(args):
@@ -203,9 +203,14 @@ def main(argv=None):
     p.add_argument("--calibration-episodes", type=int, default=4)
     p.add_argument("--calibration-iterations", type=int, default=5)
     p.add_argument("--calibration-seed", type=int, default=0)
+    p.add_argument("--tolerance", type=float, default=0.02, help="calibration stops within this of the target")
     p.add_argument("--initial", type=float, default=1.0, help="first threshold tried by every calibration")
+    p.add_argument("--initial-from", default=None,
+                   help="beta_for_rate.csv of benchmarks/gate_readings.py: its open-loop threshold for a family "
+                        "and target, where it has one, is the first one tried")
     p.add_argument("--workers", type=int, default=1)
     p.add_argument("--out", default="runs/gates_vs_nskip")
+    p.add_argument("--csv", default=None, help="also write the table to this path")
     args = p.parse_args(argv)
     torch.set_num_threads(1)
     planner_cfg = parse_planner(args.planner)
@@ -227,8 +232,15 @@ def main(argv=None):
     cal_log = out / "calibration.jsonl"
     calibrations = _read(cal_log)
     done = {(c["family"], c["target"]) for c in calibrations}
+    guesses = {}
+    if args.initial_from:
+        for row in csv.DictReader(open(args.initial_from)):
+            for key, value in row.items():
+                if key.startswith("beta_") and value not in ("", "nan"):
+                    guesses[row["reading"], float(key[5:])] = float(value)
     todo = [(args.checkpoint, fam, t, planner_cfg, args.calibration_episodes, args.calibration_iterations,
-             args.calibration_seed, args.initial) for fam in args.gates for t in args.targets if (fam, t) not in done]
+             args.calibration_seed, guesses.get((fam, t), args.initial), args.tolerance)
+            for fam in args.gates for t in args.targets if (fam, t) not in done]
     with open(cal_log, "a") as f:
         for rec in tqdm(_pool_map(_calibrate_star, todo, args.workers), total=len(todo), desc="calibration"):
             calibrations.append(rec)
@@ -254,6 +266,8 @@ def main(argv=None):
     chosen = [c for c in calibrations if c["family"] in args.gates and c["target"] in args.targets]
     report(out, chosen, [e for e in episodes if e["spec"] in specs and e["seed"] in seeds], args.paper,
            nskip_specs, _load(args.checkpoint)["task"].name)
+    if args.csv:
+        Path(args.csv).write_text((out / "table.csv").read_text())
     print((out / "table.md").read_text())
 
 

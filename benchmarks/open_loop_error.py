@@ -3,9 +3,9 @@
     python benchmarks/open_loop_error.py --checkpoints runs/exp1_model/h200/checkpoint_ep*.pt \\
         --out docs/results/exp1_model
 
-Collects ``--episodes`` real PETS episodes once (``cpu`` planner, the last
-checkpoint's model, env seeds 30000 + k; saved to ``test_episodes.pt`` and
-reused), then, for every checkpoint and every start step ``t`` of those
+Collects ``--episodes`` real PETS episodes once (``cpu`` planner, the model of
+``--collect-with``, by default the last checkpoint; env seeds 30000 + k; saved
+to ``test_episodes.pt`` and reused), then, for every checkpoint and every start step ``t`` of those
 episodes, rolls the model out open loop through the actions that were really
 executed (TS-inf, ``--particles`` particles) and measures
 ``||s_{t+k} - mean prediction||`` for ``k = 1 .. H``. This is the error a plan
@@ -64,6 +64,7 @@ def open_loop_errors(checkpoint: str, data: dict, particles: int) -> torch.Tenso
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--checkpoints", nargs="+", required=True)
+    p.add_argument("--collect-with", default=None, help="checkpoint whose PETS collects the test episodes")
     p.add_argument("--episodes", type=int, default=3)
     p.add_argument("--particles", type=int, default=20)
     p.add_argument("--out", default="runs/open_loop_error")
@@ -75,7 +76,7 @@ def main(argv=None):
     if data_path.exists():
         data = torch.load(data_path, weights_only=True)
     else:
-        data = collect(args.checkpoints[-1], args.episodes)
+        data = collect(args.collect_with or args.checkpoints[-1], args.episodes)
         torch.save(data, data_path)
     rows, curves = [], {}
     for ckpt in args.checkpoints:

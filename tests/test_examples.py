@@ -112,10 +112,16 @@ def test_gates_vs_nskip_calibrates_pairs_and_resumes(checkpoint, tmp_path):
     import csv
 
     bench = _load_benchmark("gates_vs_nskip")
+    guesses = tmp_path / "beta_for_rate.csv"
+    guesses.write_text("reading,beta_0.3,beta_0.1\ngap:lookahead=8,0.25,nan\n")
     args = ["--checkpoint", checkpoint, "--seeds", "2", "--out", str(tmp_path), "--gates", "gap:lookahead=8",
             "--targets", "0.3", "--nskip", "1", "2", "3", "--paper", "fut:beta=2,lookahead=1",
-            "--calibration-episodes", "1", "--calibration-iterations", "2"]
+            "--calibration-episodes", "1", "--calibration-iterations", "2", "--initial-from", str(guesses),
+            "--csv", str(tmp_path / "copy.csv")]
     bench.main(args)
+    assert (tmp_path / "copy.csv").read_text() == (tmp_path / "table.csv").read_text()
+    calibration = json.loads((tmp_path / "calibration.jsonl").read_text())
+    assert calibration["initial"] == 0.25 and calibration["history"][0][0] == 0.25
     rows = list(csv.DictReader(open(tmp_path / "table.csv")))
     assert [r["method"] for r in rows] == ["baseline", "gap:lookahead=8", "fut:beta=2,lookahead=1 (paper)"]
     assert rows[0]["diff_mean"] == "0.0" and rows[0]["replan_rate"] == "1.0"
