@@ -3,7 +3,7 @@
     python benchmarks/gates_vs_nskip.py --checkpoint runs/exp1_model/h200/checkpoint_ep25.pt \\
         --planner population=200,elites=20,iterations=5,particles=10 \\
         --gates "bicho:lookahead=20,align=plan_start,reduce=mean" "gap:lookahead=25" \\
-        --targets 0.4 0.3 0.2 0.15 0.1 --paper "bicho:beta=64,lookahead=20" "fut:beta=4,lookahead=1" \\
+        --targets 0.4 0.3 0.2 0.15 0.1 --fixed "bicho:beta=64,lookahead=20" "fut:beta=4,lookahead=1" \\
         --seeds 10 --workers 2 --out docs/results/gates_vs_nskip_cartpole
 
 Three phases, each resumable (finished work is appended to a jsonl file in
@@ -15,7 +15,8 @@ Three phases, each resumable (finished work is appended to a jsonl file in
    seed ``--calibration-seed``; no reward is looked at
    (``calibration.jsonl``).
 2. **Episodes.** PETS, N-Skip for every ``--nskip`` n, each calibrated gate
-   and each ``--paper`` spec run on the same ``--seeds`` episodes (env seeds
+   and each ``--fixed`` spec (a gate with its threshold set, e.g. the paper's
+   rows at the paper's β) run on the same ``--seeds`` episodes (env seeds
    10000 + k, as ``examples/exp1.py``; ``episodes.jsonl``).
 3. **Report.** Every gate row is compared with N-Skip at its own mean
    replanning rate, interpolated between the two N-Skip settings around it,
@@ -97,7 +98,7 @@ def _read(path: Path) -> list[dict]:
     return [json.loads(line) for line in path.read_text().splitlines() if line.strip()] if path.exists() else []
 
 
-def report(out: Path, calibrations: list[dict], episodes: list[dict], paper_specs: list[str],
+def report(out: Path, calibrations: list[dict], episodes: list[dict], fixed_specs: list[str],
            nskip_specs: list[str], task_name: str) -> list[dict]:
     """The CSV, markdown table and figure from the finished episodes; returns the rows."""
     by_spec = defaultdict(list)
@@ -118,9 +119,9 @@ def report(out: Path, calibrations: list[dict], episodes: list[dict], paper_spec
     row("baseline", 1.0, "baseline", "")
     for c in sorted(calibrations, key=lambda c: (c["family"], -c["target"])):
         row(c["family"], c["target"], c["spec"], c["threshold"])
-    for spec in paper_specs:
+    for spec in fixed_specs:
         name, params = parse_gate_spec(spec)
-        row(spec + " (paper)", "", spec, params.get(GATES[name].threshold_name, ""))
+        row(spec + " (fixed)", "", spec, params.get(GATES[name].threshold_name, ""))
     with open(out / "table.csv", "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=list(COLUMNS))
         w.writeheader()
@@ -163,7 +164,7 @@ def plot(out: Path, rows: list[dict], by_spec: dict, nskip_specs: list[str], pap
             families[r["method"]].append(r)
     for fam, rs in families.items():
         rs.sort(key=lambda r: r["replan_rate"])
-        marker = "*" if fam.endswith("(paper)") else "o"
+        marker = "*" if fam.endswith("(fixed)") else "o"
         ax.errorbar([r["replan_rate"] * 100 for r in rs], [r["reward_mean"] for r in rs],
                     yerr=[r["reward_std"] for r in rs], marker=marker, ms=6 if marker == "*" else 4, capsize=2,
                     label=fam, ls="-" if len(rs) > 1 else "none")
@@ -195,7 +196,8 @@ def main(argv=None):
     p.add_argument("--planner", default=None, help="planner sizes replacing the checkpoint preset's")
     p.add_argument("--gates", nargs="*", default=[], help="gate families: specs without their threshold")
     p.add_argument("--targets", type=float, nargs="+", default=[0.4, 0.3, 0.2, 0.15, 0.1])
-    p.add_argument("--paper", nargs="*", default=[], help="full gate specs run as they are (the paper's rows)")
+    p.add_argument("--fixed", nargs="*", default=[],
+                   help="full gate specs run as they are, without calibration (e.g. the paper's rows)")
     p.add_argument("--nskip", type=int, nargs="+", default=[1, 2, 3, 4, 5, 6, 7, 8, 9, 11, 14])
     p.add_argument("--seeds", type=int, default=10, help="episodes per setting")
     p.add_argument("--first-seed", type=int, default=0,
@@ -214,12 +216,12 @@ def main(argv=None):
     args = p.parse_args(argv)
     torch.set_num_threads(1)
     planner_cfg = parse_planner(args.planner)
-    for family in [*args.gates, *args.paper]:
+    for family in [*args.gates, *args.fixed]:
         if parse_gate_spec(family)[0] == "fsa":
             raise SystemExit("FSA needs its error distribution: compare it with examples/exp1.py")
     for family in args.gates:
         make_gate(with_threshold(family, args.initial))  # fail early on a bad spec
-    for spec in args.paper:
+    for spec in args.fixed:
         make_gate(spec)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -250,7 +252,7 @@ def main(argv=None):
 
     nskip_specs = [f"nskip:n={n}" for n in args.nskip]
     wanted = [c["spec"] for c in calibrations if c["family"] in args.gates and c["target"] in args.targets]
-    specs = list(dict.fromkeys(["baseline", *nskip_specs, *wanted, *args.paper]))
+    specs = list(dict.fromkeys(["baseline", *nskip_specs, *wanted, *args.fixed]))
     ep_log = out / "episodes.jsonl"
     episodes = _read(ep_log)
     have = {(e["spec"], e["seed"]) for e in episodes}
@@ -264,7 +266,7 @@ def main(argv=None):
             f.flush()
             bar.set_postfix_str(f"{rec['label']} seed {rec['seed']}: {rec['reward']:.1f}, {rec['replans']} replans")
     chosen = [c for c in calibrations if c["family"] in args.gates and c["target"] in args.targets]
-    report(out, chosen, [e for e in episodes if e["spec"] in specs and e["seed"] in seeds], args.paper,
+    report(out, chosen, [e for e in episodes if e["spec"] in specs and e["seed"] in seeds], args.fixed,
            nskip_specs, _load(args.checkpoint)["task"].name)
     if args.csv:
         Path(args.csv).write_text((out / "table.csv").read_text())

@@ -115,7 +115,7 @@ def test_gates_vs_nskip_calibrates_pairs_and_resumes(checkpoint, tmp_path):
     guesses = tmp_path / "beta_for_rate.csv"
     guesses.write_text("reading,beta_0.3,beta_0.1\ngap:lookahead=8,0.25,nan\n")
     args = ["--checkpoint", checkpoint, "--seeds", "2", "--out", str(tmp_path), "--gates", "gap:lookahead=8",
-            "--targets", "0.3", "--nskip", "1", "2", "3", "--paper", "fut:beta=2,lookahead=1",
+            "--targets", "0.3", "--nskip", "1", "2", "3", "--fixed", "fut:beta=2,lookahead=1",
             "--calibration-episodes", "1", "--calibration-iterations", "2", "--initial-from", str(guesses),
             "--csv", str(tmp_path / "copy.csv")]
     bench.main(args)
@@ -123,7 +123,7 @@ def test_gates_vs_nskip_calibrates_pairs_and_resumes(checkpoint, tmp_path):
     calibration = json.loads((tmp_path / "calibration.jsonl").read_text())
     assert calibration["initial"] == 0.25 and calibration["history"][0][0] == 0.25
     rows = list(csv.DictReader(open(tmp_path / "table.csv")))
-    assert [r["method"] for r in rows] == ["baseline", "gap:lookahead=8", "fut:beta=2,lookahead=1 (paper)"]
+    assert [r["method"] for r in rows] == ["baseline", "gap:lookahead=8", "fut:beta=2,lookahead=1 (fixed)"]
     assert rows[0]["diff_mean"] == "0.0" and rows[0]["replan_rate"] == "1.0"
     episodes = [json.loads(line) for line in (tmp_path / "episodes.jsonl").read_text().splitlines()]
     assert len(episodes) == 2 * 6 and {e["seed"] for e in episodes} == {0, 1}
