@@ -86,6 +86,15 @@ def test_processing_round_trip_and_mask_form(name):
     assert task.obs_preproc(obs).shape == (6, task.model_in_dim - task.action_dim)
 
 
+@pytest.mark.parametrize("name", ["pets_cartpole", "pets_reacher"])
+def test_large_preset_plans_more_with_the_cpu_net(name):
+    """``large`` is the Experiment I planner (200 candidates, 5 iterations, 10 particles) over the cpu net."""
+    task = get_task(name)
+    cpu, large = task.preset("cpu"), task.preset("large")
+    assert (large.population, large.elites, large.iterations, large.particles) == (200, 20, 5, 10)
+    assert large.replace(population=100, elites=10, iterations=3, particles=5) == cpu
+
+
 @pytest.mark.parametrize("name", TASKS)
 def test_presets(name):
     task = get_task(name)

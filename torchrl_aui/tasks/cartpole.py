@@ -71,6 +71,12 @@ CARTPOLE = register_task(
                 weight_decays=PETS_DECAYS_3X500, epochs=5,
                 online_episodes=15,
             ),
+            "large": Preset(
+                task_horizon=200, plan_horizon=25, population=200, elites=20,
+                iterations=5, particles=10, hidden=200, num_layers=3,
+                weight_decays=PETS_DECAYS_3X500, epochs=5,
+                online_episodes=15,
+            ),
             "paper": Preset(
                 task_horizon=200, plan_horizon=25, population=400, elites=40,
                 iterations=5, particles=20, hidden=500, num_layers=3,

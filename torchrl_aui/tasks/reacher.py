@@ -110,6 +110,11 @@ REACHER = register_task(
                 iterations=3, particles=5, hidden=200, num_layers=3,
                 weight_decays=DECAYS_3X200, online_episodes=15,
             ),
+            "large": Preset(
+                task_horizon=150, plan_horizon=25, population=200, elites=20,
+                iterations=5, particles=10, hidden=200, num_layers=3,
+                weight_decays=DECAYS_3X200, online_episodes=15,
+            ),
             "paper": Preset(
                 task_horizon=150, plan_horizon=25, population=400, elites=40,
                 iterations=5, particles=20, hidden=200, num_layers=4,
