@@ -35,11 +35,12 @@ def main(argv=None):
     p.add_argument("--checkpoint", required=True)
     p.add_argument("--seeds", type=int, default=3)
     p.add_argument("--planner", default=None, help="planner overrides, as for examples/exp1.py")
+    p.add_argument("--scale", default="mixture", help="FUT's plan variance: mixture (whose KL grows with age) or model")
     args = p.parse_args(argv)
     torch.set_num_threads(1)
     task, preset, model, _ = load_pretrained(args.checkpoint)
     preset = preset.replace(**parse_planner(args.planner))
-    gate = FUT(beta=float("inf"), lookahead=1)
+    gate = FUT(beta=float("inf"), lookahead=1, scale=args.scale)
     terms = defaultdict(list)
     compare = gate.compare
 

@@ -342,7 +342,7 @@ def fut_fixture(steps):
 def test_fut_against_hand_computed_kl(planner, reduce):
     td, cand = fut_fixture([1, 3, 4])
     la = 3
-    out = FUT(1e9, la, planner=planner, reduce=reduce)(td.clone())
+    out = FUT(1e9, la, planner=planner, reduce=reduce, scale="mixture")(td.clone())
     obs = td[K.OBSERVATION].numpy()
     for row, i in enumerate(cand):
         L = min(la, H - i)
@@ -356,17 +356,18 @@ def test_fut_against_hand_computed_kl(planner, reduce):
         assert out[K.GATE_SCORE][row].item() == pytest.approx(want, rel=1e-3)
     assert not out[K.GATE_REPLAN].any()
     beta = float(out[K.GATE_SCORE][1])
-    strict = FUT(beta, la, planner=planner, reduce=reduce)(td.clone())
+    strict = FUT(beta, la, planner=planner, reduce=reduce, scale="mixture")(td.clone())
     assert strict[K.GATE_REPLAN][1].item()
 
 
-def test_fut_trusts_its_own_prediction(planner):
+@pytest.mark.parametrize("scale, key", [("model", K.PLAN_OBS_MODEL_SCALE), ("mixture", K.PLAN_OBS_SCALE)])
+def test_fut_trusts_its_own_prediction(planner, scale, key):
     td, cand = fut_fixture([0, 2])
     obs = td[K.OBSERVATION]
     for row, i in enumerate(cand):
         td[K.PLAN_OBS_LOC][row, i:] = obs[row] + DELTA * torch.arange(1, H - i + 1).unsqueeze(-1)
-        td[K.PLAN_OBS_SCALE][row] = 0.0
-    out = FUT(0.01, 4, planner=planner)(td)
+        td[key][row] = 0.0
+    out = FUT(0.01, 4, planner=planner, scale=scale)(td)
     assert not out[K.GATE_REPLAN].any()
     assert out[K.GATE_SCORE].abs().max() < 1e-3
 

@@ -5,7 +5,7 @@ from .projection import KLProjectionGate, _choice
 
 __all__ = ["FUT", "SCALES"]
 
-SCALES = ("mixture", "model")
+SCALES = ("model", "mixture")
 
 
 class FUT(KLProjectionGate):
@@ -20,14 +20,16 @@ class FUT(KLProjectionGate):
 
     ``scale`` chooses the variance of both distributions:
 
+    * ``"model"`` (default): the ensemble's own predicted variance of each
+      step (``("plan", "obs", "model_scale")``), which does not accumulate
+      along the plan; the score then measures how far the re-projected mean
+      has moved from the plan's, in units of one-step model noise. It grows
+      steeply with plan age, as the paper's β values imply
+      (``docs/gates.md``).
     * ``"mixture"``: the particle mixture's total variance
       (``("plan", "obs", "scale")``). The plan's grows along the horizon, the
       one-step re-projection's does not, so the KL grows with plan age even
-      when the real state follows the plan.
-    * ``"model"``: the ensemble's own predicted variance of each step
-      (``("plan", "obs", "model_scale")``), which does not accumulate; the
-      score then measures how far the re-projected mean has moved from the
-      plan's in units of one-step model noise.
+      when the real state follows the plan: the score is then mostly the age.
 
     Examples:
         >>> import torch
@@ -39,13 +41,13 @@ class FUT(KLProjectionGate):
         ...                        torch.ones(1), particles=4)
         >>> planner = CEMPlanner(env, planning_horizon=6, population=8, elites=2, iterations=1)
         >>> td = planner(TensorDict({"observation": torch.zeros(2, 3)}, [2]))
-        >>> gate = FUT(beta=1e3, lookahead=3, planner=planner, scale="model")
+        >>> gate = FUT(beta=1e3, lookahead=3, planner=planner)
         >>> td = gate(td)
         >>> td["gate", "replan"].shape, td["gate", "score"].shape
         (torch.Size([2, 1]), torch.Size([2, 1]))
     """
 
-    def __init__(self, beta: float, lookahead: int, *, scale: str = "mixture", **options):
+    def __init__(self, beta: float, lookahead: int, *, scale: str = "model", **options):
         super().__init__(beta, lookahead, **options)
         self.scale = _choice(type(self).__name__, "scale", scale, SCALES)
         self.plan_keys = ("obs_loc", "obs_scale" if scale == "mixture" else "obs_model_scale")
