@@ -8,7 +8,8 @@ For every gate and target it runs :func:`torchrl_aui.gates.calibrate_threshold`
 on ``--episodes`` calibration episodes (the same seeds for every threshold
 tried), then runs ``--check-seeds`` new episodes (seeds 1000..) with the chosen
 threshold and reports the rate reached there. Each finished (gate, target) is
-appended to ``<out>/calibration.jsonl``; rerunning skips it.
+appended to ``<out>/calibration.jsonl`` (one whole line, flushed); rerunning
+skips it, even after a crash in the middle of a line.
 
 A gate whose rate varies between episodes needs more of them: BICHO on
 Cartpole met every target with ``--episodes 30 --check-seeds 30`` and missed
@@ -27,6 +28,7 @@ from tqdm import tqdm
 from torchrl_aui.factory import make_planner
 from torchrl_aui.gated import GatedPlanner
 from torchrl_aui.gates import GATES, calibrate_threshold, gate_label, make_gate, parse_gate_spec
+from torchrl_aui.io import append_jsonl, read_jsonl
 from torchrl_aui.tasks import make_env
 from torchrl_aui.training import load_pretrained
 
@@ -91,20 +93,18 @@ def main(argv=None):
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     log = out / "calibration.jsonl"
-    results = [json.loads(line) for line in log.read_text().splitlines()] if log.exists() else []
+    results = read_jsonl(log, what="calibration log")
     done = {(r["spec"], r["target"]) for r in results}
     todo = [(args.checkpoint, spec, target, args.episodes, args.iterations, args.check_seeds)
             for spec in args.gates for target in args.targets if (spec, target) not in done]
     pool = mp.get_context("spawn").Pool(args.workers) if args.workers > 1 else None
     rows = pool.imap_unordered(_star, todo) if pool else map(_star, todo)
-    with open(log, "a") as f:
-        for row in tqdm(rows, total=len(todo), desc="calibration"):
-            results.append(row)
-            f.write(json.dumps(row) + "\n")
-            f.flush()
-            tqdm.write(f"{row['gate']:>20}  target {row['target']:.2f}  calibration {row['calibration_rate']:.3f}  "
-                       f"check {row['check_rate']:.3f} ({'ok' if row['within_5pp'] else 'MISS'})  "
-                       f"reward {sum(row['check_rewards']) / len(row['check_rewards']):.1f}")
+    for row in tqdm(rows, total=len(todo), desc="calibration"):
+        results.append(row)
+        append_jsonl(log, row)
+        tqdm.write(f"{row['gate']:>20}  target {row['target']:.2f}  calibration {row['calibration_rate']:.3f}  "
+                   f"check {row['check_rate']:.3f} ({'ok' if row['within_5pp'] else 'MISS'})  "
+                   f"reward {sum(row['check_rewards']) / len(row['check_rewards']):.1f}")
     if pool:
         pool.close()
         pool.join()

@@ -8,8 +8,11 @@ the trajectory-quality figure:
     python examples/exp1.py --checkpoint runs/learning_cartpole/seed0/checkpoint.pt \
         --out docs/results/exp1_cartpole --seeds 10 --workers 2
 
-Finished (setting, seed) episodes are appended to ``<out>/episodes.jsonl``;
-rerunning the command skips them, so an interrupted sweep resumes.
+Finished (setting, seed) episodes are appended to ``<out>/episodes.jsonl``
+(one whole line each, flushed); rerunning the command skips them, so an
+interrupted sweep resumes, even after a crash in the middle of a line.
+FSA's calibration is cached in ``<out>/fsa_calibration.pt`` and read back
+through the library's safe loader.
 """
 from __future__ import annotations
 
@@ -30,6 +33,7 @@ from torchrl_aui.factory import make_planner
 from torchrl_aui.gated import GatedPlanner
 from torchrl_aui.gates import FSA
 from torchrl_aui.gates.registry import gate_label, make_gate, parse_gate_spec
+from torchrl_aui.io import append_jsonl, load_file, read_jsonl, save_file
 from torchrl_aui.tasks import make_env
 from torchrl_aui.training import load_pretrained
 from torchrl_aui import keys as K
@@ -55,9 +59,12 @@ def calibrate_fsa(checkpoint: str, out: Path) -> Path:
     planned = data[w["preset"].task_horizon:]  # the random first episode is not what the planner sees
     gate = FSA(0.5).calibrate_from_model(w["model"], planned["observation"], planned["action"],
                                           planned["next", "observation"])
-    path = out / "fsa_calibration.pt"
-    torch.save({"errors": gate.errors}, path)
-    return path
+    return save_file(out / "fsa_calibration.pt", {"errors": gate.errors})
+
+
+def load_fsa_errors(path: str | Path) -> torch.Tensor:
+    """The cached FSA errors; a missing, corrupt or unsafe file raises ``LoadError`` naming it."""
+    return load_file(path, what="FSA calibration", keys=["errors"])["errors"]
 
 
 def parse_planner(text: str | None) -> dict:
@@ -79,7 +86,7 @@ def run_episode(checkpoint: str, spec: str, seed: int, fsa_errors: str | None, p
     planner = make_planner(task, model, preset)
     gate = make_gate(spec)
     if isinstance(gate, FSA):
-        gate.calibrate(torch.load(fsa_errors, weights_only=True)["errors"])
+        gate.calibrate(load_fsa_errors(fsa_errors))
     policy = GatedPlanner(planner, gate)
     env = policy.prepare_env(make_env(task))
     env.set_seed(10_000 + seed)
@@ -248,10 +255,12 @@ def main(argv=None):
     for s in specs:
         make_gate(s)  # fail early on a bad spec
     fsa_path = out / "fsa_calibration.pt"
-    if any(parse_gate_spec(s)[0] == "fsa" for s in specs) and not fsa_path.exists():
-        calibrate_fsa(args.checkpoint, out)
+    if any(parse_gate_spec(s)[0] == "fsa" for s in specs):
+        if not fsa_path.exists():
+            calibrate_fsa(args.checkpoint, out)
+        load_fsa_errors(fsa_path)  # a bad cache fails here, before any episode
     log = out / "episodes.jsonl"
-    records = [json.loads(line) for line in log.read_text().splitlines()] if log.exists() else []
+    records = read_jsonl(log, what="sweep log")
     mixed = {json.dumps(r.get("planner", {}), sort_keys=True) for r in records} - {json.dumps(planner_cfg, sort_keys=True)}
     if mixed:
         raise SystemExit(f"{log} holds episodes of another planner config ({', '.join(sorted(mixed))}); "
@@ -260,7 +269,7 @@ def main(argv=None):
     seeds = range(args.first_seed, args.first_seed + args.seeds)
     todo = [(args.checkpoint, s, seed, str(fsa_path), planner_cfg) for s in specs for seed in seeds
             if (s, seed) not in done]
-    with open(log, "a") as f, tqdm(total=len(todo), desc="exp1 episodes") as bar:
+    with tqdm(total=len(todo), desc="exp1 episodes") as bar:
         if args.workers > 1:
             pool = mp.get_context("spawn").Pool(args.workers)
             results = pool.imap_unordered(_star, todo)
@@ -268,8 +277,7 @@ def main(argv=None):
             pool, results = None, map(_star, todo)
         for rec in results:
             records.append(rec)
-            f.write(json.dumps(rec) + "\n")
-            f.flush()
+            append_jsonl(log, rec)
             bar.set_postfix_str(f"{rec['label']} seed {rec['seed']}: {rec['reward']:.1f}, {rec['replans']} replans")
             bar.update()
         if pool is not None:

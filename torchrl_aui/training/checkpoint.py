@@ -2,13 +2,12 @@
 from __future__ import annotations
 
 import os
-import pickle
-import tempfile
 from pathlib import Path
 from typing import Any
 
-import torch
 from tensordict import TensorDict, TensorDictBase
+
+from ..io import LoadError, load_file, save_file
 
 __all__ = ["CheckpointError", "save_checkpoint", "load_checkpoint", "td_to_plain", "td_from_plain"]
 
@@ -16,7 +15,7 @@ FORMAT = "torchrl_aui.checkpoint"
 VERSION = 1
 
 
-class CheckpointError(RuntimeError):
+class CheckpointError(LoadError):
     """The file is not a usable torchrl_aui checkpoint (corrupt, foreign or mismatched)."""
 
 
@@ -34,25 +33,11 @@ def save_checkpoint(path: str | os.PathLike, payload: dict[str, Any]) -> Path:
 
     A crash while writing leaves the previous checkpoint intact.
     """
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    payload = {"format": FORMAT, "version": VERSION, **payload}
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            torch.save(payload, f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-    return path
+    return save_file(path, {"format": FORMAT, "version": VERSION, **payload})
 
 
 def load_checkpoint(path: str | os.PathLike, *, task: str | None = None) -> dict[str, Any]:
-    """Loads a checkpoint without executing code from it (``weights_only=True``).
+    """Loads a checkpoint without executing code from it (through :func:`torchrl_aui.io.load_file`).
 
     Raises:
         CheckpointError: missing, corrupt, foreign (not written by
@@ -60,14 +45,7 @@ def load_checkpoint(path: str | os.PathLike, *, task: str | None = None) -> dict
             task than ``task``.
     """
     path = Path(path)
-    if not path.is_file():
-        raise CheckpointError(f"no checkpoint at {path}")
-    try:
-        payload = torch.load(path, map_location="cpu", weights_only=True)
-    except (pickle.UnpicklingError, RuntimeError, EOFError, ValueError, AttributeError) as err:
-        raise CheckpointError(
-            f"{path} is corrupt or holds objects other than tensors and plain data: {err}"
-        ) from err
+    payload = load_file(path, what="checkpoint", error=CheckpointError)
     if not isinstance(payload, dict) or payload.get("format") != FORMAT:
         raise CheckpointError(f"{path} is not a torchrl_aui checkpoint")
     if payload.get("version") != VERSION:
