@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import time
+import warnings
 
 import torch
 from tensordict import TensorDictBase
@@ -15,6 +16,16 @@ from .imagine import imagine
 from .model_env import EnsembleModelEnv
 
 __all__ = ["CEMPlanner"]
+
+
+def _check_bounds(low: torch.Tensor, high: torch.Tensor) -> None:
+    if not (torch.isfinite(low).all() and torch.isfinite(high).all()):
+        raise ValueError(f"CEMPlanner needs finite action bounds, got low={low.tolist()}, high={high.tolist()}")
+    if not (low < high).all():
+        raise ValueError(
+            f"CEMPlanner needs action_low < action_high in every dimension, got low={low.tolist()}, "
+            f"high={high.tolist()}"
+        )
 
 
 class CEMPlanner(MPCPlannerBase):
@@ -39,6 +50,16 @@ class CEMPlanner(MPCPlannerBase):
     warm-start entries (``is_init`` and the stored plan and step) are read
     when present, so a wrapper that selects inputs must keep them (as
     :class:`~torchrl_aui.gated.GatedPlanner` does).
+
+    Non-finite values: a particle whose imagined return is NaN or inf (a
+    diverging or NaN-poisoned ensemble member, a reward that is not finite)
+    is left out of its candidate's mean return (see
+    :func:`~torchrl_aui.planners.imagine`), so one bad member of five leaves
+    planning to the other four; a candidate none of whose particles is
+    finite ranks last. The first time this happens the planner warns once
+    (``RuntimeWarning``), and :attr:`counters` counts both. A non-finite
+    observation cannot be planned from: it raises a ``ValueError`` naming the
+    key and the row.
 
     Args:
         env: an :class:`~torchrl_aui.planners.EnsembleModelEnv` (its ensemble,
@@ -85,6 +106,7 @@ class CEMPlanner(MPCPlannerBase):
             raise ValueError(f"elites ({elites}) must be in [1, population={population}]")
         if not 0.0 <= alpha < 1.0:
             raise ValueError(f"alpha must be in [0, 1), got {alpha}")
+        _check_bounds(env.action_spec.space.low, env.action_spec.space.high)
         if device is not None:
             env = env.to(device)  # moves the specs (action bounds) with the ensemble
         super().__init__(env, action_key=action_key)
@@ -109,6 +131,7 @@ class CEMPlanner(MPCPlannerBase):
         }
         self._update_io_keys()
         self.reset_counters()
+        self._warned_nonfinite = False
 
     # ------------------------------------------------------------------ keys
     def set_keys(self, **kwargs) -> "CEMPlanner":
@@ -150,8 +173,17 @@ class CEMPlanner(MPCPlannerBase):
         return self.action_spec.space.high
 
     def reset_counters(self) -> None:
-        """Zeroes :attr:`counters` (rows planned, model forward rows, seconds, non-finite candidates)."""
-        self.counters = {"plan_calls": 0, "plan_rows": 0, "model_rows": 0, "plan_time": 0.0, "nonfinite": 0}
+        """Zeroes :attr:`counters`.
+
+        They are ``plan_calls``, ``plan_rows`` (rows planned),
+        ``model_rows`` (ensemble forward rows), ``plan_time`` (seconds), and,
+        summed over every CEM iteration's candidates, ``nonfinite_particles``
+        (particles with a NaN or inf imagined return, left out of their
+        candidate's mean) and ``nonfinite`` (candidates all of whose
+        particles were, ranked last).
+        """
+        self.counters = {"plan_calls": 0, "plan_rows": 0, "model_rows": 0, "plan_time": 0.0, "nonfinite": 0,
+                         "nonfinite_particles": 0}
 
     def make_tensordict_primer(self) -> TensorDictPrimer:
         """Primer carrying the plan and its imagined statistics between steps.
@@ -206,13 +238,31 @@ class CEMPlanner(MPCPlannerBase):
             torch.nn.init.trunc_normal_(noise, 0.0, 1.0, -2.0, 2.0)
             samples = mean.unsqueeze(1) + std.unsqueeze(1) * noise
             result = imagine(model, reward_fn, obs, samples, P, termination_fn=term)
-            self.counters["nonfinite"] += result.num_nonfinite
+            if result.num_nonfinite_particles:
+                self._count_nonfinite(result)
             idx = result.returns.topk(self.elites, dim=1).indices
             elite = samples.gather(1, idx.view(n, -1, 1, 1).expand(n, self.elites, H, A))
             mean = self.alpha * mean + (1 - self.alpha) * elite.mean(1)
             var = self.alpha * var + (1 - self.alpha) * elite.var(1, unbiased=False)
         self.counters["model_rows"] += self.iterations * n * self.population * P * H
         return mean
+
+    def _count_nonfinite(self, result) -> None:
+        self.counters["nonfinite"] += result.num_nonfinite
+        self.counters["nonfinite_particles"] += result.num_nonfinite_particles
+        if self._warned_nonfinite:
+            return
+        self._warned_nonfinite = True
+        by_member = result.nonfinite_by_member.tolist()
+        total = result.returns.numel() * self.particles
+        warnings.warn(
+            f"CEMPlanner: {result.num_nonfinite_particles} of {total} imagined particles have a NaN or "
+            f"inf return (per ensemble member: {by_member}); they are left out of their candidates' "
+            f"mean return and {result.num_nonfinite} candidates without a finite particle rank last. "
+            f"Counted in planner.counters['nonfinite_particles'] and ['nonfinite']; this planner "
+            f"warns only once.",
+            RuntimeWarning, stacklevel=2,
+        )
 
     @torch.no_grad()
     def planning(self, td: TensorDictBase) -> torch.Tensor:
@@ -228,7 +278,22 @@ class CEMPlanner(MPCPlannerBase):
             )
         n = td.numel()
         obs = obs.reshape(n, O).to(self.action_low)
+        self._check_finite(obs, td.batch_size)
         return self.optimise(obs, self._initial_mean(td, n))
+
+    def _check_finite(self, obs: torch.Tensor, batch: torch.Size) -> None:
+        bad = ~torch.isfinite(obs).all(-1)
+        if not bad.any():
+            return
+        rows = bad.nonzero().squeeze(-1)
+        first = int(rows[0])
+        index = tuple(int(i) for i in torch.unravel_index(rows[0], batch)) if batch else ()
+        where = f" in row {index[0] if len(index) == 1 else index}" if index else ""
+        raise ValueError(
+            f"CEMPlanner: {self._keys['observation']!r} is not finite{where} ({len(rows)} of "
+            f"{len(bad)} rows planned): {obs[first].tolist()}; the env returned NaN or inf, which "
+            f"cannot be planned from"
+        )
 
     @torch.no_grad()
     def forward(self, tensordict: TensorDictBase, tensordict_out=None, **kwargs) -> TensorDictBase:

@@ -29,20 +29,31 @@ _SHARED_START_MIN_ROWS = 64
 class Imagination:
     """Result of :func:`imagine` for ``N`` start states and ``K`` candidates.
 
-    ``returns`` is ``[N, K]`` (mean over particles of the summed reward; NaN
-    and inf become ``-inf``). The per-step statistics, present when
-    ``stats=True``, are ``[N, K, H, O]`` (observation) and ``[N, K, H]``
-    (reward): ``obs_loc``/``obs_var`` are the moments of the particle mixture,
-    split into ``obs_epistemic`` (variance of the per-member means) and
+    ``returns`` is ``[N, K]``: the mean over a candidate's particles of their
+    summed reward. A particle whose summed reward is NaN or inf (a NaN or inf
+    model output or reward anywhere along its trajectory) is left out of that
+    mean and of every statistic below; a candidate none of whose particles is
+    finite gets ``-inf``. ``num_nonfinite`` counts those candidates,
+    ``num_nonfinite_particles`` the particles left out, and
+    ``nonfinite_by_member`` ``[E]`` the latter per ensemble member (particle
+    ``p`` belongs to member ``p % E``).
+
+    The per-step statistics, present when ``stats=True``, are
+    ``[N, K, H, O]`` (observation) and ``[N, K, H]`` (reward):
+    ``obs_loc``/``obs_var`` are the moments of the particle mixture, split
+    into ``obs_epistemic`` (variance of the per-member means) and
     ``obs_aleatoric`` (the rest, i.e. the average within-member variance).
     ``obs_model_var`` is the ensemble's own predicted variance of that step,
     averaged over members and particles: unlike the mixture variance it does
     not include the spread of the particles, so it does not accumulate along
-    the horizon.
+    the horizon. With particles left out, members weigh by their finite
+    particles; a candidate without any has NaN statistics.
     """
 
     returns: torch.Tensor
     num_nonfinite: int
+    num_nonfinite_particles: int = 0
+    nonfinite_by_member: torch.Tensor | None = None
     obs_loc: torch.Tensor | None = None
     obs_var: torch.Tensor | None = None
     obs_epistemic: torch.Tensor | None = None
@@ -136,24 +147,39 @@ def imagine(
         done = termination_fn(states[:-1], act, states[1:]).reshape(H, E, rows)
         alive = torch.ones_like(done)
         alive[1:] = ~done[:-1].to(torch.uint8).cummax(0).values.bool()
-        r = r * alive
-    total = r.sum(0)
-    # [E, N, K, m] -> mean over members and particles
-    returns = total.view(E, N, K, m).mean(dim=(0, 3))
-    bad = ~torch.isfinite(returns)
-    num_bad = int(bad.sum())
-    if num_bad:
-        returns = returns.masked_fill(bad, float("-inf"))
-    out = Imagination(returns=returns, num_nonfinite=num_bad)
+        r = torch.where(alive, r, 0.0)  # what a particle imagines after it ended, NaN included, does not count
+    total = r.sum(0).view(E, N, K, m)
+    finite = torch.isfinite(total)
+    num_bad_particles = finite.numel() - int(finite.sum())
+    if not num_bad_particles:
+        returns = total.mean(dim=(0, 3))
+        out = Imagination(returns=returns, num_nonfinite=0,
+                          nonfinite_by_member=torch.zeros(E, dtype=torch.long, device=obs.device))
+        keep = None
+    else:
+        count = finite.sum(dim=(0, 3))
+        returns = total.masked_fill(~finite, 0.0).sum(dim=(0, 3)) / count
+        empty = count == 0
+        returns = returns.masked_fill(empty, float("-inf"))
+        out = Imagination(returns=returns, num_nonfinite=int(empty.sum()),
+                          num_nonfinite_particles=num_bad_particles,
+                          nonfinite_by_member=(~finite).sum(dim=(1, 2, 3)))
+        keep = finite
     if stats:
         loc = locs.view(E, H, N, K, m, O)
         var = vars_.view(E, H, N, K, m, O)
         rew = r.transpose(0, 1).contiguous().view(E, H, N, K, m)
-        mix_loc = loc.mean(dim=(0, 4))
-        model_var = var.mean(dim=(0, 4))
-        total_var = model_var + loc.var(dim=(0, 4), unbiased=False)
-        member_loc = loc.mean(dim=4)  # [E, H, N, K, O]
-        epistemic = member_loc.var(dim=0, unbiased=False)
+        if keep is None:
+            mix_loc = loc.mean(dim=(0, 4))
+            model_var = var.mean(dim=(0, 4))
+            total_var = model_var + loc.var(dim=(0, 4), unbiased=False)
+            member_loc = loc.mean(dim=4)  # [E, H, N, K, O]
+            epistemic = member_loc.var(dim=0, unbiased=False)
+            reward_loc = rew.mean(dim=(0, 4))
+            reward_var = rew.var(dim=(0, 4), unbiased=False)
+        else:
+            mix_loc, model_var, total_var, epistemic, reward_loc, reward_var = _finite_moments(
+                loc, var, rew, keep)
         aleatoric = (total_var - epistemic).clamp_min(0.0)
 
         def nk_first(x):  # [H, N, K, ...] -> [N, K, H, ...]
@@ -164,6 +190,35 @@ def imagine(
         out.obs_epistemic = nk_first(epistemic)
         out.obs_aleatoric = nk_first(aleatoric)
         out.obs_model_var = nk_first(model_var)
-        out.reward_loc = nk_first(rew.mean(dim=(0, 4)))
-        out.reward_var = nk_first(rew.var(dim=(0, 4), unbiased=False))
+        out.reward_loc = nk_first(reward_loc)
+        out.reward_var = nk_first(reward_var)
     return out
+
+
+def _finite_moments(loc, var, rew, keep):
+    """The statistics of :func:`imagine` over the particles in ``keep`` only.
+
+    ``loc``/``var`` are ``[E, H, N, K, m, O]``, ``rew`` ``[E, H, N, K, m]``,
+    ``keep`` ``[E, N, K, m]``. Members weigh by their kept particles, so the
+    law of total variance still splits ``total_var`` into the epistemic part
+    and the rest.
+    """
+    E, N, K, m = keep.shape
+    k6 = keep.view(E, 1, N, K, m, 1)
+    k5 = keep.view(E, 1, N, K, m)
+    count = keep.sum(dim=(0, 3)).view(1, N, K, 1).to(loc.dtype)  # broadcasts over [H, N, K, O]
+
+    def mean(x, k, n):  # masked mean over members and particles
+        return torch.where(k, x, 0.0).sum(dim=(0, 4)) / n
+
+    mix_loc = mean(loc, k6, count)
+    model_var = mean(var, k6, count)
+    total_var = model_var + mean((loc - mix_loc.unsqueeze(0).unsqueeze(4)).square(), k6, count)
+    per_member = keep.sum(dim=3).view(E, 1, N, K, 1).to(loc.dtype)
+    member_loc = torch.where(k6, loc, 0.0).sum(dim=4) / per_member.clamp_min(1.0)  # [E, H, N, K, O]
+    spread = (member_loc - mix_loc.unsqueeze(0)).square() * per_member
+    epistemic = spread.sum(dim=0) / count
+    rcount = count.squeeze(-1)
+    reward_loc = mean(rew, k5, rcount)
+    reward_var = mean((rew - reward_loc.unsqueeze(0).unsqueeze(4)).square(), k5, rcount)
+    return mix_loc, model_var, total_var, epistemic, reward_loc, reward_var
