@@ -3,7 +3,9 @@
 A gate spec is ``name`` or ``name:param=value,param=value``, e.g.
 ``nskip:n=3``, ``fsa:c=0.5``, ``cb:c=0.5``, ``fut:beta=4,lookahead=1``,
 ``bicho:beta=64,lookahead=10``, ``gap:beta=0.5,lookahead=25``. ``baseline`` is
-PETS (``nskip:n=0``).
+PETS (``nskip:n=0``). Values are read as integers, then floats, then text
+(``none`` is ``None``); :func:`make_gate` checks them against the gate's
+constructor and names the gate, the parameter and the value it refuses.
 """
 from __future__ import annotations
 
@@ -17,7 +19,9 @@ from .fut import FUT
 from .n_skip import NSkip
 from .return_gap import ReturnGap
 
-__all__ = ["GATES", "register_gate", "make_gate", "parse_gate_spec", "gate_label"]
+__all__ = ["GATES", "register_gate", "make_gate", "parse_gate_spec", "gate_label", "describe_gate"]
+
+_NUMERIC = {"int": "an integer", "float": "a number"}
 
 GATES: dict[str, type[ReplanGate]] = {"nskip": NSkip, "fsa": FSA, "cb": CB, "fut": FUT, "bicho": BICHO,
                                     "gap": ReturnGap}
@@ -56,42 +60,139 @@ def parse_gate_spec(spec: str) -> tuple[str, dict]:
     params = {}
     for item in filter(None, rest.split(",")):
         key, eq, val = item.partition("=")
-        if not eq:
+        key = key.strip()
+        if not eq or not key:
             raise ValueError(f"gate spec {spec!r}: expected param=value, got {item!r}")
-        params[key.strip()] = _value(val.strip())
+        if key in params:
+            raise ValueError(f"gate spec {spec!r}: parameter {key!r} is given twice")
+        params[key] = _value(val.strip())
     return name, params
 
 
 def make_gate(spec: str | tuple[str, dict], **overrides) -> ReplanGate:
     """Builds a gate from a spec string or ``(name, params)``.
 
+    Every error names the spec, the gate and the parameter.
+
     Raises:
         KeyError: unknown gate name (lists the known ones).
-        TypeError: a parameter the gate does not take (lists the ones it takes).
+        TypeError: a parameter the gate does not take, or a required one
+            missing (lists the ones it takes).
+        ValueError: a value the gate refuses: text where it takes a number,
+            or out of its range (the gate's own check, e.g. a negative
+            ``beta``).
+
+    Examples:
+        >>> make_gate("fut:beta=abc,lookahead=1")  # doctest: +ELLIPSIS
+        Traceback (most recent call last):
+        ...
+        ValueError: gate spec 'fut:beta=abc,lookahead=1': gate 'fut', parameter 'beta' must be a number, got 'abc'; 'fut' takes beta (float), lookahead (int), ...
     """
     name, params = parse_gate_spec(spec) if isinstance(spec, str) else (spec[0].lower(), dict(spec[1]))
+    text = spec if isinstance(spec, str) else _spec_text(name, params)
     if name not in GATES:
         raise KeyError(f"unknown gate {name!r}; known gates: {sorted(GATES) + ['baseline']}")
     cls = GATES[name]
     params.update(overrides)
-    accepted = _accepted_params(cls)
+    types = _param_types(cls)
+    accepted = list(types)
+    takes = ", ".join(f"{k} ({t})" if t else k for k, t in types.items())
     unknown = sorted(set(params) - set(accepted))
     if unknown:
-        raise TypeError(f"gate {name!r} takes {accepted}, got unknown {unknown}")
-    return cls(**params)
+        raise TypeError(f"gate spec {text!r}: gate {name!r} takes {accepted}, got unknown {unknown}")
+    missing = [k for k in _required_params(cls) if k not in params]
+    if missing:
+        raise TypeError(f"gate spec {text!r}: gate {name!r} needs {missing}; it takes {takes}")
+    for key, value in params.items():
+        kind = types[key].replace(" | None", "")
+        if isinstance(value, str) and value.lower() == "none" and types[key].endswith("| None"):
+            params[key] = None
+        elif kind in _NUMERIC and isinstance(value, str):
+            raise ValueError(f"gate spec {text!r}: gate {name!r}, parameter {key!r} must be "
+                             f"{_NUMERIC[kind]}, got {value!r}; {name!r} takes {takes}")
+    try:
+        return cls(**params)
+    except (TypeError, ValueError) as err:
+        raise type(err)(f"gate spec {text!r}: {err}") from err
 
 
-def _accepted_params(cls: type) -> list[str]:
-    """Keyword names ``cls(...)`` accepts, following ``**options`` up to the base classes."""
-    names: list[str] = []
+def _spec_text(name: str, params: dict) -> str:
+    return name + (":" + ",".join(f"{k}={v}" for k, v in params.items()) if params else "")
+
+
+def _init_params(cls: type) -> list[inspect.Parameter]:
+    """The keyword parameters ``cls(...)`` accepts, following ``**options`` up to the base classes.
+
+    The base class's come first (``beta``, ``lookahead``, then a subclass's options).
+    """
+    levels: list[list[inspect.Parameter]] = []
     for klass in cls.__mro__:
         if "__init__" not in vars(klass):
             continue
         params = inspect.signature(klass.__init__).parameters.values()
-        names += [p.name for p in params if p.name != "self" and p.kind not in (p.VAR_KEYWORD, p.VAR_POSITIONAL)]
+        levels.append([p for p in params if p.name != "self" and p.kind not in (p.VAR_KEYWORD, p.VAR_POSITIONAL)])
         if not any(p.kind == p.VAR_KEYWORD for p in params):
             break
-    return list(dict.fromkeys(names))
+    found: dict[str, inspect.Parameter] = {}
+    for level in reversed(levels):
+        for p in level:
+            found.setdefault(p.name, p)
+    return list(found.values())
+
+
+def _accepted_params(cls: type) -> list[str]:
+    """Keyword names ``cls(...)`` accepts, following ``**options`` up to the base classes."""
+    return [p.name for p in _init_params(cls)]
+
+
+def _param_types(cls: type) -> dict[str, str]:
+    """``{name: annotation text}`` of what ``cls(...)`` accepts (``""`` where unannotated)."""
+    out = {}
+    for p in _init_params(cls):
+        ann = p.annotation
+        if ann is inspect.Parameter.empty:
+            ann = ""
+        elif not isinstance(ann, str):
+            ann = getattr(ann, "__name__", str(ann))
+        out[p.name] = ann
+    return out
+
+
+def _required_params(cls: type) -> list[str]:
+    return [p.name for p in _init_params(cls) if p.default is inspect.Parameter.empty]
+
+
+_PLAIN = (type(None), bool, int, float, str)
+_BOUND = {"planner"}
+
+
+def describe_gate(gate: ReplanGate) -> str:
+    """A stable description of a gate's hyper-parameters, e.g. ``"FUT(beta=4.0, lookahead=1, ...)"``.
+
+    It is the class name and every constructor parameter that the gate keeps
+    as an attribute of the same name (or with a leading underscore) holding
+    ``None``, a bool, a number or a text. Learnt or accumulated state (FSA's
+    error sample, counters) and bound objects (the planner) are not part of
+    it, so the description of a gate does not change while it runs. The
+    trainer stores it in checkpoints and refuses to resume with a gate
+    described otherwise.
+
+    Examples:
+        >>> describe_gate(make_gate("baseline")) == describe_gate(make_gate("nskip:n=0"))
+        True
+        >>> describe_gate(make_gate("nskip:n=3"))
+        'NSkip(n=3)'
+    """
+    state = vars(gate)
+    parts = []
+    for name in _accepted_params(type(gate)):
+        if name in _BOUND:
+            continue
+        for attr in (name, "_" + name):
+            if attr in state and isinstance(state[attr], _PLAIN):
+                parts.append(f"{name}={state[attr]!r}")
+                break
+    return f"{type(gate).__name__}({', '.join(parts)})"
 
 
 def gate_label(spec: str | tuple[str, dict]) -> str:
