@@ -8,11 +8,13 @@ hyper-parameters. Tasks live in a registry; users add their own with
 from __future__ import annotations
 
 import dataclasses
+import math
+import numbers
 from dataclasses import dataclass, field
 from typing import Callable
 
 import torch
-from torchrl.envs import DoubleToFloat, EnvBase, TransformedEnv
+from torchrl.envs import Compose, DoubleToFloat, EnvBase, StepCounter, TransformedEnv
 
 __all__ = [
     "PETS_DECAYS_3X500",
@@ -25,6 +27,8 @@ __all__ = [
     "get_task",
     "list_tasks",
     "make_env",
+    "env_episode_length",
+    "check_task_horizon",
 ]
 
 
@@ -33,6 +37,11 @@ PETS_DECAYS_3X500 = (1e-4, 2.5e-4, 2.5e-4, 5e-4)  # Cartpole
 PETS_DECAYS_3X200 = (2.5e-4, 5e-4, 5e-4, 7.5e-4)  # Pusher
 PETS_DECAYS_4X200 = (2.5e-5, 5e-5, 7.5e-5, 7.5e-5, 1e-4)  # Reacher, HalfCheetah
 DECAYS_3X200 = (2.5e-5, 5e-5, 7.5e-5, 1e-4)  # the 4x200 decays for a 3x200 cpu-sized net
+
+
+_INTEGER_FIELDS = {"task_horizon": 1, "plan_horizon": 1, "population": 1, "elites": 1, "iterations": 1,
+                   "particles": 1, "ensemble_size": 1, "hidden": 1, "num_layers": 1, "epochs": 0,
+                   "batch_size": 1, "online_episodes": 0}
 
 
 @dataclass(frozen=True)
@@ -44,6 +53,19 @@ class Preset:
     CEM momentum, ``particles`` TS-inf particles per candidate, an ensemble of
     ``ensemble_size`` MLPs with ``num_layers`` hidden layers of ``hidden``
     units, one weight decay per linear layer (``num_layers + 1`` values).
+
+    ``task_horizon`` is the number of env steps of one training episode: the
+    online trainer collects one batch of ``task_horizon`` steps per
+    iteration (one ``metrics.csv`` row), resetting the env before it, and
+    sizes its replay buffer by it; the Experiment I scripts roll episodes of
+    that length. It must not exceed the env's own episode length (its
+    ``TimeLimit``/``StepCounter`` limit or dm_control's step limit):
+    :func:`check_task_horizon`, called by the trainer, raises otherwise,
+    because one row would then span several env episodes. A shorter
+    ``task_horizon`` is allowed and cuts every episode after that many
+    steps. An env that terminates early (``gym_invertedpendulum``) is reset
+    within the batch, so its row then holds several short episodes.
+    ``plan_horizon`` is the planner's look-ahead ``H``.
     """
 
     task_horizon: int
@@ -64,14 +86,20 @@ class Preset:
     online_episodes: int = 15
 
     def __post_init__(self):
-        if self.plan_horizon < 1:
-            raise ValueError(f"plan_horizon must be >= 1, got {self.plan_horizon}")
-        if self.task_horizon < 1:
-            raise ValueError(f"task_horizon must be >= 1, got {self.task_horizon}")
-        if not 0 < self.elites <= self.population:
+        for name, least in _INTEGER_FIELDS.items():
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < least:
+                raise ValueError(f"Preset: {name} must be an integer >= {least}, got {value!r}")
+        if self.elites > self.population:
             raise ValueError(
                 f"elites must be in [1, population={self.population}], got {self.elites}"
             )
+        for name, low, high in (("alpha", 0.0, 1.0), ("lr", 0.0, math.inf), ("holdout_ratio", 0.0, 1.0)):
+            value = getattr(self, name)
+            ok = isinstance(value, numbers.Real) and not isinstance(value, bool) and low <= value < high
+            if not ok or (name == "lr" and value == 0):
+                rule = "a finite number > 0" if name == "lr" else f"in [{low:g}, {high:g})"
+                raise ValueError(f"Preset: {name} must be {rule}, got {value!r}")
         if len(self.weight_decays) != self.num_layers + 1:
             raise ValueError(
                 f"weight_decays needs num_layers + 1 = {self.num_layers + 1} values "
@@ -139,6 +167,19 @@ class Task:
     def __post_init__(self):
         if "cpu" not in self.presets:
             raise ValueError(f"task {self.name!r} needs a 'cpu' preset")
+        for name in ("obs_dim", "action_dim"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < 1:
+                raise ValueError(f"task {self.name!r}: {name} must be an integer >= 1, got {value!r}")
+        if (self.action_low is None) != (self.action_high is None):
+            raise ValueError(
+                f"task {self.name!r}: give both action_low and action_high, or neither (then both are "
+                f"read from the env), got action_low={self.action_low!r}, action_high={self.action_high!r}"
+            )
+        if self.action_low is not None:
+            low = self._bound("action_low", self.action_low)
+            high = self._bound("action_high", self.action_high)
+            _check_bounds(f"task {self.name!r}", low, high)
         with torch.no_grad():
             feat = self.obs_preproc(torch.zeros(2, self.obs_dim))
         if feat.shape[:-1] != (2,):
@@ -158,15 +199,50 @@ class Task:
                 f"known presets: {sorted(self.presets)}"
             ) from None
 
+    def _bound(self, name: str, value) -> torch.Tensor:
+        """``value`` (a number or ``action_dim`` numbers) as an ``[A]`` tensor; raises naming the field."""
+        try:
+            t = torch.as_tensor(value, dtype=torch.float64)
+        except (TypeError, ValueError, RuntimeError):
+            raise ValueError(f"task {self.name!r}: {name} must be a number or a sequence of "
+                             f"{self.action_dim} numbers, got {value!r}") from None
+        if t.dim() > 1 or (t.dim() == 1 and t.shape[0] != self.action_dim):
+            raise ValueError(f"task {self.name!r}: {name} must be a number or a sequence of "
+                             f"action_dim={self.action_dim} numbers, got shape {tuple(t.shape)}: {value!r}")
+        return t.expand(self.action_dim)
+
     def action_bounds(self, env: EnvBase | None = None) -> tuple[torch.Tensor, torch.Tensor]:
-        """Lower and upper action bounds as ``[A]`` float tensors."""
-        if self.action_low is None or self.action_high is None:
+        """Lower and upper action bounds as ``[A]`` float tensors.
+
+        Bounds read from the env (``action_low``/``action_high`` None) are
+        checked like the task's own: finite, of ``action_dim`` values,
+        ``low < high``.
+        """
+        if self.action_low is None:
             env = env if env is not None else make_env(self)
-            spec = env.action_spec
-            return spec.space.low.float().clone(), spec.space.high.float().clone()
-        low = torch.as_tensor(self.action_low, dtype=torch.float32).expand(self.action_dim)
-        high = torch.as_tensor(self.action_high, dtype=torch.float32).expand(self.action_dim)
+            space = getattr(env.action_spec, "space", None)
+            if not hasattr(space, "low"):
+                raise ValueError(f"task {self.name!r}: the env's action spec "
+                                 f"({type(env.action_spec).__name__}) has no bounds; set action_low "
+                                 f"and action_high on the task")
+            low, high = space.low.float().clone(), space.high.float().clone()
+            _check_bounds(f"task {self.name!r} (bounds read from the env's action spec)", low, high)
+            return low, high
+        low = self._bound("action_low", self.action_low).float()
+        high = self._bound("action_high", self.action_high).float()
         return low.clone(), high.clone()
+
+
+def _check_bounds(owner: str, low: torch.Tensor, high: torch.Tensor) -> None:
+    for name, t in (("action_low", low), ("action_high", high)):
+        if not torch.isfinite(t).all():
+            raise ValueError(f"{owner}: {name} must be finite, got {t.tolist()}")
+    bad = (low >= high).nonzero().flatten().tolist()
+    if bad:
+        raise ValueError(
+            f"{owner}: action_low must be < action_high in every dimension, but not in {bad}: "
+            f"action_low={low.tolist()}, action_high={high.tolist()}"
+        )
 
 
 _REGISTRY: dict[str, Task] = {}
@@ -220,3 +296,45 @@ def make_env(task: Task | str, *, seed: int | None = None, device="cpu", **kwarg
     if seed is not None:
         env.set_seed(seed)
     return env
+
+
+def env_episode_length(env: EnvBase) -> int | None:
+    """The env's own episode length in steps, where it can be read (else ``None``).
+
+    It is the smallest of: the ``max_steps`` of a TorchRL ``StepCounter``
+    transform, a gymnasium env's ``TimeLimit`` (its ``max_episode_steps``),
+    and dm_control's step limit.
+    """
+    limits = []
+    if isinstance(env, TransformedEnv):
+        transforms = env.transform if isinstance(env.transform, Compose) else [env.transform]
+        limits += [int(t.max_steps) for t in transforms if isinstance(t, StepCounter) and t.max_steps is not None]
+        env = env.base_env
+    inner = getattr(env, "_env", None)
+    steps = getattr(getattr(inner, "spec", None), "max_episode_steps", None)
+    if isinstance(steps, numbers.Integral):
+        limits.append(int(steps))
+    wrapped = inner
+    for _ in range(32):  # gymnasium wrappers, outermost first
+        if wrapped is None:
+            break
+        steps = getattr(wrapped, "_max_episode_steps", None)
+        if isinstance(steps, numbers.Integral):
+            limits.append(int(steps))
+        wrapped = getattr(wrapped, "env", None)
+    step_limit = getattr(inner, "_step_limit", None)
+    if isinstance(step_limit, numbers.Real) and math.isfinite(step_limit):
+        limits.append(int(round(step_limit)))
+    return min(limits) if limits else None
+
+
+def check_task_horizon(task: Task, preset: Preset, env: EnvBase) -> None:
+    """Raises unless ``preset.task_horizon`` fits in the env's own episode length (see :class:`Preset`)."""
+    limit = env_episode_length(env)
+    if limit is not None and preset.task_horizon > limit:
+        raise ValueError(
+            f"task {task.name!r}: task_horizon={preset.task_horizon} is longer than the env's episode "
+            f"length ({limit} steps), so one training episode would span several env episodes; "
+            f"set task_horizon <= {limit} (Preset.replace(task_horizon={limit})) or lengthen the env's "
+            f"episodes"
+        )
