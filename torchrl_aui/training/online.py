@@ -27,9 +27,10 @@ from ..analysis import prediction_errors
 from ..factory import make_model, make_planner
 from ..gated import GatedPlanner
 from ..gates import FSA, ReplanGate, make_gate
+from ..gates.registry import describe_gate
 from ..models.train import BootstrapBatches, EnsembleNLLLoss, evaluate, split_holdout
 from ..planners.cem import CEMPlanner
-from ..tasks.base import Preset, Task, get_task, make_env
+from ..tasks.base import Preset, Task, check_task_horizon, get_task, make_env
 from .accounting import StepTimer
 from .checkpoint import CheckpointError, load_checkpoint, save_checkpoint, td_from_plain, td_to_plain
 
@@ -41,7 +42,7 @@ METRICS = (
     "iteration", "episode_reward", "steps", "replans", "replan_rate", "pred_error",
     "plan_time", "gate_time", "env_time", "other_time", "train_time", "log_time", "episode_time",
     "iteration_time", "wall_time", "train_nll", "holdout_nll", "train_mse", "holdout_mse",
-    "plan_calls", "plan_model_rows", "gate_model_rows", "nonfinite",
+    "plan_calls", "plan_model_rows", "gate_model_rows", "nonfinite", "nonfinite_particles",
 )
 """Columns of ``metrics.csv``: one row per collected episode (iteration 0 is the random one).
 
@@ -50,7 +51,12 @@ including FUT/BICHO re-projections), ``env_time`` (inside ``env.step``),
 ``other_time`` (the rest of collection: collector bookkeeping, resets),
 ``train_time`` (model fitting and evaluation), ``log_time`` (loggers, CSV,
 checkpoint). ``episode_time`` = plan + gate + env + other is the collection
-time; ``iteration_time`` = episode + train + log."""
+time; ``iteration_time`` = episode + train + log. ``nonfinite_particles``
+counts the episode's imagined particles whose return was NaN or inf (left
+out of their candidates' means) and ``nonfinite`` its candidates without a
+finite particle (ranked last), both over every CEM iteration (see
+:class:`~torchrl_aui.planners.CEMPlanner`); the TorchRL logger gets them
+too."""
 
 
 @dataclass
@@ -108,7 +114,8 @@ def _episode_counters(policy: GatedPlanner, planner: CEMPlanner) -> dict[str, fl
     c = policy.counters
     return {"plan_time": c["plan_time"], "gate_time": c["gate_time"], "plan_calls": c["plan_calls"],
             "plan_model_rows": c["plan_model_rows"], "gate_model_rows": c["gate_model_rows"],
-            "replans": c["replans"], "nonfinite": planner.counters["nonfinite"]}
+            "replans": c["replans"], "nonfinite": planner.counters["nonfinite"],
+            "nonfinite_particles": planner.counters["nonfinite_particles"]}
 
 
 def _make_logger(kind: str | None, out_dir: Path, name: str):
@@ -148,6 +155,17 @@ def train(
     from it. Each episode's initial state and planning noise are seeded from
     ``(seed, iteration)``, so a resumed run repeats the uninterrupted one.
 
+    The checkpoint also records what defines the run: the task, every
+    preset field (after ``preset_overrides``), the seed, the gate (by
+    :func:`~torchrl_aui.gates.registry.describe_gate`: its class and
+    hyper-parameters, whether given as a spec or an object), the device and,
+    with an FSA gate, ``fsa_window``. A resume that differs in any of them
+    would not repeat the run, so it raises one
+    :class:`~torchrl_aui.training.CheckpointError` listing every differing
+    field with its checkpoint and its new value. ``episodes`` may differ
+    (a resume with more episodes extends the run); ``out_dir``, ``logger``
+    and ``progress`` do not define the run.
+
     Args:
         task, preset: registry names or objects.
         episodes: planner episodes after the random one (default
@@ -170,6 +188,12 @@ def train(
 
     Returns:
         A :class:`RunResult` with one metrics row per episode.
+
+    Raises:
+        CheckpointError: on resume, an unreadable checkpoint or one of
+            another run.
+        ValueError: ``preset.task_horizon`` longer than the env's episode
+            length (see :class:`~torchrl_aui.tasks.Preset`).
     """
     task = get_task(task) if isinstance(task, str) else task
     preset = task.preset(preset) if isinstance(preset, str) else preset
@@ -187,14 +211,14 @@ def train(
     planner = make_planner(task, model, preset)
     gate = make_gate(gate) if isinstance(gate, str) else gate
     policy = GatedPlanner(planner, gate)
+    run = _run_fields(task, preset, seed, gate, device, fsa_window)
     optimizer = torch.optim.Adam(model.parameters(), lr=preset.lr)
     buffer = ReplayBuffer(storage=LazyTensorStorage(preset.task_horizon * (episodes + 1)), batch_size=preset.batch_size)
     rows: list[dict] = []
     start_iteration = 0
     if resume and ckpt_path.exists():
-        ckpt = load_checkpoint(ckpt_path, task=task.name)
-        if ckpt["preset"] != dataclasses.asdict(preset):
-            raise CheckpointError(f"{ckpt_path} was written with another preset: {ckpt['preset']}")
+        ckpt = load_checkpoint(ckpt_path)
+        _check_same_run(ckpt_path, ckpt, run)
         try:
             model.load_state_dict(ckpt["model"])
         except RuntimeError as err:
@@ -210,7 +234,9 @@ def train(
     if start_iteration >= total_iterations:
         return RunResult(rows, model, planner, policy, out_dir)
 
-    env = policy.prepare_env(make_env(task, device=device))
+    env = make_env(task, device=device)
+    check_task_horizon(task, preset, env)
+    env = policy.prepare_env(env)
     timer = StepTimer()
     env.append_transform(timer)
     remaining = total_iterations - start_iteration
@@ -292,6 +318,7 @@ def train(
             "plan_model_rows": diff["plan_model_rows"],
             "gate_model_rows": diff["gate_model_rows"],
             "nonfinite": diff["nonfinite"],
+            "nonfinite_particles": diff["nonfinite_particles"],
             **fit.metrics,
         }
         rows.append(row)
@@ -304,7 +331,7 @@ def train(
             "task": task.name, "preset": dataclasses.asdict(preset), "seed": seed,
             "iteration": fit.iteration, "model": model.state_dict(), "optimizer": optimizer.state_dict(),
             "buffer": td_to_plain(buffer[: len(buffer)]), "rows": rows,
-            "gate": gate.state_dict(),
+            "gate": gate.state_dict(), "run": run, "overrides": dict(preset_overrides),
         })
         finish_row(row, t_log)
         _write_csv(out_dir / "metrics.csv", rows)
@@ -327,12 +354,49 @@ def train(
     trainer.register_op("process_optim_batch", fit.process_optim_batch)
     trainer.register_op("post_steps", on_post_steps)
     (out_dir / "config.json").write_text(json.dumps(
-        {"task": task.name, "preset": dataclasses.asdict(preset), "seed": seed, "episodes": episodes}, indent=2))
+        {"task": task.name, "preset": dataclasses.asdict(preset), "seed": seed, "episodes": episodes,
+         "gate": run["gate"], "device": run["device"], "overrides": dict(preset_overrides)}, indent=2))
     try:
         trainer.train()
     finally:
         collector.shutdown()
     return RunResult(rows, model, planner, policy, out_dir)
+
+
+def _run_fields(task: Task, preset: Preset, seed: int, gate: ReplanGate, device, fsa_window: int) -> dict:
+    """What defines a run, as plain data: task, seed, gate, device, ``fsa_window`` (FSA) and ``preset.<field>``."""
+    run = {"task": task.name, "seed": seed, "gate": describe_gate(gate), "device": str(torch.device(device))}
+    if isinstance(gate, FSA):
+        run["fsa_window"] = fsa_window
+    run.update({f"preset.{k}": _plain(v) for k, v in dataclasses.asdict(preset).items()})
+    return run
+
+
+def _plain(value):
+    return list(value) if isinstance(value, tuple) else value
+
+
+def _check_same_run(path: Path, ckpt: dict, run: dict) -> None:
+    """Raises one :class:`CheckpointError` listing every field where ``run`` differs from the checkpoint's.
+
+    A checkpoint written before the whole run was recorded has only its
+    task, seed and preset checked.
+    """
+    stored = ckpt.get("run")
+    if stored is None:
+        stored = {"task": ckpt.get("task"), "seed": ckpt.get("seed")}
+        stored.update({f"preset.{k}": _plain(v) for k, v in ckpt.get("preset", {}).items()})
+        names = list(stored)
+    else:
+        names = list(dict.fromkeys([*run, *stored]))
+    unset = "(not set)"
+    diffs = [(k, stored.get(k, unset), run.get(k, unset)) for k in names if stored.get(k, unset) != run.get(k, unset)]
+    if diffs:
+        lines = "\n".join(f"  {k}: {old!r} in the checkpoint, {new!r} now" for k, old, new in diffs)
+        raise CheckpointError(
+            f"{path} belongs to another run; resuming would not repeat it. Differences:\n{lines}\n"
+            f"Resume with the checkpoint's arguments, or start a new run (another out_dir, or resume=False)."
+        )
 
 
 def load_pretrained(path: str | Path, *, device="cpu"):
