@@ -1,5 +1,6 @@
 """The paper's table columns on synthetic runs with known answers, and the reports' refusals."""
 import csv
+import math
 import importlib.util
 import json
 from pathlib import Path
@@ -90,3 +91,37 @@ def test_prediction_errors_reads_the_executed_plan_step():
     assert step.tolist() == [0, 2, 3]
     assert torch.allclose(err, torch.tensor([5.0, 0.0, 5.0]))
     assert prediction_errors(TensorDict({}, [3])) is None
+
+
+def test_paired_vs_nskip_interpolates_per_seed_and_gives_a_t_interval():
+    from scipy import stats
+
+    from torchrl_aui.analysis import interpolate_reward, paired_vs_nskip
+
+    # N-Skip at 25 % and 20 % on three seeds; the gate replans 22.5 % on average
+    nskip = [{"seed": s, "reward": w, "replans": rc, "steps": 200}
+             for s, (w25, w20) in enumerate([(170.0, 160.0), (172.0, 150.0), (168.0, 166.0)])
+             for rc, w in ((50, w25), (40, w20))]
+    gate = [{"seed": s, "reward": w, "replans": rc, "steps": 200}
+            for s, (w, rc) in enumerate([(171.0, 44), (160.0, 46), (168.0, 45)])]
+    out = paired_vs_nskip(gate, nskip)
+    assert out["replan_rate"] == 0.225 and out["seeds"] == 3
+    base = [165.0, 161.0, 167.0]  # each seed's N-Skip line at 22.5 %
+    assert interpolate_reward([(0.25, 172.0), (0.2, 150.0)], 0.225) == 161.0
+    diff = [171.0 - 165.0, 160.0 - 161.0, 168.0 - 167.0]
+    assert out["nskip_reward_mean"] == pytest.approx(sum(base) / 3)
+    assert out["diff_mean"] == pytest.approx(sum(diff) / 3)
+    half = stats.t.ppf(0.975, 2) * stats.tstd(diff) / 3 ** 0.5
+    assert (out["diff_ci_low"], out["diff_ci_high"]) == pytest.approx((2 - half, 2 + half))
+    assert out["nskip_between"] == (0.2, 0.25)
+
+
+def test_paired_vs_nskip_outside_the_curve_and_missing_seeds():
+    from torchrl_aui.analysis import paired_vs_nskip
+
+    nskip = [{"seed": 0, "reward": 170.0, "replans": 50, "steps": 200},
+             {"seed": 0, "reward": 160.0, "replans": 40, "steps": 200}]
+    out = paired_vs_nskip([{"seed": 0, "reward": 100.0, "replans": 10, "steps": 200}], nskip)
+    assert math.isnan(out["diff_mean"]) and math.isnan(out["nskip_reward_mean"])
+    with pytest.raises(MissingRunsError, match=r"seeds \[1\]"):
+        paired_vs_nskip([{"seed": 1, "reward": 1.0, "replans": 45, "steps": 200}], nskip)

@@ -284,11 +284,12 @@ def test_mismatched_keys():
         gp.set_keys(plan="x")
 
 
-def test_planner_without_distributions():
+@pytest.mark.parametrize("scale, key", [("model", K.PLAN_OBS_MODEL_SCALE), ("mixture", K.PLAN_OBS_SCALE)])
+def test_planner_without_distributions(scale, key):
     planner = tiny_planner()
-    planner.out_keys = [k for k in planner.out_keys if k != K.PLAN_OBS_SCALE]
+    planner.out_keys = [k for k in planner.out_keys if k != key]
     with pytest.raises(ValueError, match="does not write it"):
-        GatedPlanner(planner, FUT(1.0, 2))
+        GatedPlanner(planner, FUT(1.0, 2, scale=scale))
     with pytest.raises(TypeError, match="CEMPlanner-like"):
         GatedPlanner(object(), NSkip(1))
     with pytest.raises(TypeError, match="ReplanGate"):
