@@ -44,6 +44,7 @@ from paper_tables import PAPER  # noqa: E402
 from torchrl_aui.analysis import paired_vs_nskip  # noqa: E402
 from torchrl_aui.factory import make_planner  # noqa: E402
 from torchrl_aui.gates import GATES, calibrate_threshold, gate_label, make_gate, parse_gate_spec  # noqa: E402
+from torchrl_aui.io import append_jsonl, read_jsonl  # noqa: E402
 from torchrl_aui.tasks import make_env  # noqa: E402
 
 COLUMNS = ("method", "target_rate", "seeds", "replan_rate", "reward_mean", "reward_std", "nskip_reward_mean",
@@ -92,10 +93,6 @@ def _pool_map(fn, tasks, workers):
             pool.join()
     else:
         yield from map(fn, tasks)
-
-
-def _read(path: Path) -> list[dict]:
-    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()] if path.exists() else []
 
 
 def report(out: Path, calibrations: list[dict], episodes: list[dict], fixed_specs: list[str],
@@ -232,7 +229,7 @@ def main(argv=None):
     cfg_path.write_text(json.dumps(config))
 
     cal_log = out / "calibration.jsonl"
-    calibrations = _read(cal_log)
+    calibrations = read_jsonl(cal_log, what="calibration log")
     done = {(c["family"], c["target"]) for c in calibrations}
     guesses = {}
     if args.initial_from:
@@ -243,28 +240,24 @@ def main(argv=None):
     todo = [(args.checkpoint, fam, t, planner_cfg, args.calibration_episodes, args.calibration_iterations,
              args.calibration_seed, guesses.get((fam, t), args.initial), args.tolerance)
             for fam in args.gates for t in args.targets if (fam, t) not in done]
-    with open(cal_log, "a") as f:
-        for rec in tqdm(_pool_map(_calibrate_star, todo, args.workers), total=len(todo), desc="calibration"):
-            calibrations.append(rec)
-            f.write(json.dumps(rec) + "\n")
-            f.flush()
-            tqdm.write(f"{rec['family']} target {rec['target']:.2f}: {rec['spec']} rate {rec['calibration_rate']:.3f}")
+    for rec in tqdm(_pool_map(_calibrate_star, todo, args.workers), total=len(todo), desc="calibration"):
+        calibrations.append(rec)
+        append_jsonl(cal_log, rec)
+        tqdm.write(f"{rec['family']} target {rec['target']:.2f}: {rec['spec']} rate {rec['calibration_rate']:.3f}")
 
     nskip_specs = [f"nskip:n={n}" for n in args.nskip]
     wanted = [c["spec"] for c in calibrations if c["family"] in args.gates and c["target"] in args.targets]
     specs = list(dict.fromkeys(["baseline", *nskip_specs, *wanted, *args.fixed]))
     ep_log = out / "episodes.jsonl"
-    episodes = _read(ep_log)
+    episodes = read_jsonl(ep_log, what="episode log")
     have = {(e["spec"], e["seed"]) for e in episodes}
     seeds = range(args.first_seed, args.first_seed + args.seeds)
     todo = [(args.checkpoint, s, seed, None, planner_cfg) for s in specs for seed in seeds if (s, seed) not in have]
-    with open(ep_log, "a") as f:
-        bar = tqdm(_pool_map(_episode_star, todo, args.workers), total=len(todo), desc="episodes")
-        for rec in bar:
-            episodes.append(rec)
-            f.write(json.dumps(rec) + "\n")
-            f.flush()
-            bar.set_postfix_str(f"{rec['label']} seed {rec['seed']}: {rec['reward']:.1f}, {rec['replans']} replans")
+    bar = tqdm(_pool_map(_episode_star, todo, args.workers), total=len(todo), desc="episodes")
+    for rec in bar:
+        episodes.append(rec)
+        append_jsonl(ep_log, rec)
+        bar.set_postfix_str(f"{rec['label']} seed {rec['seed']}: {rec['reward']:.1f}, {rec['replans']} replans")
     chosen = [c for c in calibrations if c["family"] in args.gates and c["target"] in args.targets]
     report(out, chosen, [e for e in episodes if e["spec"] in specs and e["seed"] in seeds], args.fixed,
            nskip_specs, _load(args.checkpoint)["task"].name)

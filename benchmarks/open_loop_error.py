@@ -24,6 +24,7 @@ import torch
 from torchrl_aui.factory import make_planner
 from torchrl_aui.gated import GatedPlanner
 from torchrl_aui.gates import NSkip
+from torchrl_aui.io import load_file, save_file
 from torchrl_aui.planners import imagine
 from torchrl_aui.tasks import make_env
 from torchrl_aui.training import load_pretrained
@@ -74,10 +75,10 @@ def main(argv=None):
     out.mkdir(parents=True, exist_ok=True)
     data_path = out / "test_episodes.pt"
     if data_path.exists():
-        data = torch.load(data_path, weights_only=True)
+        data = load_file(data_path, what="test episodes", keys=("observation", "action", "next_observation"))
     else:
         data = collect(args.collect_with or args.checkpoints[-1], args.episodes)
-        torch.save(data, data_path)
+        save_file(data_path, data)
     rows, curves = [], {}
     for ckpt in args.checkpoints:
         err = open_loop_errors(ckpt, data, args.particles)
