@@ -48,7 +48,19 @@ from torchrl_aui.io import append_jsonl, read_jsonl  # noqa: E402
 from torchrl_aui.tasks import make_env  # noqa: E402
 
 COLUMNS = ("method", "target_rate", "seeds", "replan_rate", "reward_mean", "reward_std", "nskip_reward_mean",
-           "diff_mean", "diff_ci_low", "diff_ci_high", "threshold", "nskip_rates", "label")
+           "diff_mean", "diff_ci_low", "diff_ci_high", "threshold", "nskip_rates", "label",
+           "early_rate", "late_rate", "early_reward", "late_reward", "wins")
+
+
+def phases(episodes: list[dict], split: int) -> dict:
+    """Replanning rate and reward per step before and after step ``split``, over the episodes."""
+    out = {}
+    for name, part in (("early", slice(0, split)), ("late", slice(split, None))):
+        flags = [c == "1" for e in episodes for c in e["replanned"][part]]
+        rewards = [w for e in episodes for w in e.get("rewards", [])[part]]
+        out[f"{name}_rate"] = sum(flags) / len(flags) if flags else float("nan")
+        out[f"{name}_reward"] = sum(rewards) / len(rewards) if rewards else float("nan")
+    return out
 
 
 def with_threshold(family: str, value) -> str:
@@ -96,7 +108,7 @@ def _pool_map(fn, tasks, workers):
 
 
 def report(out: Path, calibrations: list[dict], episodes: list[dict], fixed_specs: list[str],
-           nskip_specs: list[str], task_name: str) -> list[dict]:
+           nskip_specs: list[str], task_name: str, split: int = 50) -> list[dict]:
     """The CSV, markdown table and figure from the finished episodes; returns the rows."""
     by_spec = defaultdict(list)
     for e in episodes:
@@ -110,8 +122,9 @@ def report(out: Path, calibrations: list[dict], episodes: list[dict], fixed_spec
             return
         cmp = paired_vs_nskip(eps, nskip)
         rows.append({"method": method, "target_rate": target, "threshold": threshold, "label": gate_label(spec),
-                     **{k: v for k, v in cmp.items() if k != "nskip_between"},
-                     "nskip_rates": "{:.3f}-{:.3f}".format(*cmp["nskip_between"])})
+                     **{k: v for k, v in cmp.items() if k not in ("nskip_between", "diffs")},
+                     "nskip_rates": "{:.3f}-{:.3f}".format(*cmp["nskip_between"]),
+                     "wins": f"{sum(d > 0 for d in cmp['diffs'])}/{len(cmp['diffs'])}", **phases(eps, split)})
 
     row("baseline", 1.0, "baseline", "")
     for c in sorted(calibrations, key=lambda c: (c["family"], -c["target"])):
@@ -124,13 +137,14 @@ def report(out: Path, calibrations: list[dict], episodes: list[dict], fixed_spec
         w.writeheader()
         w.writerows(rows)
     fmt = lambda v: f"{v:.3f}" if isinstance(v, float) else str(v)  # noqa: E731
-    md = ["| method | target | β / c | seeds | rate | reward | N-Skip at that rate | difference [95 % CI] |",
-          "|---|---|---|---|---|---|---|---|"]
+    md = [f"| method | target | β / c | seeds | rate | reward | N-Skip at that rate | difference [95 % CI] | "
+          f"seeds won | rate before / after step {split} |",
+          "|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         md.append(f"| {r['method']} | {fmt(r['target_rate'])} | {r['threshold']} | {r['seeds']} | "
                   f"{r['replan_rate']:.3f} | {r['reward_mean']:.1f} ± {r['reward_std']:.1f} | "
                   f"{r['nskip_reward_mean']:.1f} | {r['diff_mean']:+.1f} [{r['diff_ci_low']:+.1f}, "
-                  f"{r['diff_ci_high']:+.1f}] |")
+                  f"{r['diff_ci_high']:+.1f}] | {r['wins']} | {r['early_rate']:.2f} / {r['late_rate']:.2f} |")
     (out / "table.md").write_text("\n".join(md) + "\n")
     plot(out, rows, by_spec, nskip_specs, PAPER.get(task_name, {}))
     return rows
@@ -208,6 +222,8 @@ def main(argv=None):
                    help="beta_for_rate.csv of benchmarks/gate_readings.py: its open-loop threshold for a family "
                         "and target, where it has one, is the first one tried")
     p.add_argument("--workers", type=int, default=1)
+    p.add_argument("--phase-split", type=int, default=50,
+                   help="the table splits replanning and reward at this step (Cartpole: the swing-up is over by 50)")
     p.add_argument("--out", default="runs/gates_vs_nskip")
     p.add_argument("--csv", default=None, help="also write the table to this path")
     args = p.parse_args(argv)
@@ -260,7 +276,7 @@ def main(argv=None):
         bar.set_postfix_str(f"{rec['label']} seed {rec['seed']}: {rec['reward']:.1f}, {rec['replans']} replans")
     chosen = [c for c in calibrations if c["family"] in args.gates and c["target"] in args.targets]
     report(out, chosen, [e for e in episodes if e["spec"] in specs and e["seed"] in seeds], args.fixed,
-           nskip_specs, _load(args.checkpoint)["task"].name)
+           nskip_specs, _load(args.checkpoint)["task"].name, args.phase_split)
     if args.csv:
         Path(args.csv).write_text((out / "table.csv").read_text())
     print((out / "table.md").read_text())

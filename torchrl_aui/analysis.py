@@ -162,7 +162,8 @@ def paired_vs_nskip(method: Sequence[Mapping], nskip: Sequence[Mapping], *, conf
     Returns:
         ``seeds``, ``replan_rate``, ``reward_mean``, ``reward_std``,
         ``nskip_reward_mean``, ``diff_mean``, ``diff_ci_low``,
-        ``diff_ci_high`` and ``nskip_between`` (the two N-Skip rates the
+        ``diff_ci_high``, ``diffs`` (the per-seed differences, in the order
+        of ``method``) and ``nskip_between`` (the two N-Skip rates the
         comparison interpolates between, equal when it hits one); NaN
         differences when the rate lies outside N-Skip's range.
 
@@ -205,6 +206,6 @@ def paired_vs_nskip(method: Sequence[Mapping], nskip: Sequence[Mapping], *, conf
         "seeds": n, "replan_rate": rate,
         "reward_mean": float(rewards.mean()), "reward_std": float(rewards.std()),
         "nskip_reward_mean": float(base.mean()), "diff_mean": mean,
-        "diff_ci_low": mean - half, "diff_ci_high": mean + half,
+        "diff_ci_low": mean - half, "diff_ci_high": mean + half, "diffs": diff.tolist(),
         "nskip_between": (below, above),
     }
