@@ -125,6 +125,7 @@ def test_gates_vs_nskip_calibrates_pairs_and_resumes(checkpoint, tmp_path):
     rows = list(csv.DictReader(open(tmp_path / "table.csv")))
     assert [r["method"] for r in rows] == ["baseline", "gap:lookahead=8", "fut:beta=2,lookahead=1 (fixed)"]
     assert rows[0]["diff_mean"] == "0.0" and rows[0]["replan_rate"] == "1.0"
+    assert rows[0]["wins"] == "0/2" and rows[0]["early_rate"] == rows[0]["late_rate"] == "1.0"
     episodes = [json.loads(line) for line in (tmp_path / "episodes.jsonl").read_text().splitlines()]
     assert len(episodes) == 2 * 6 and {e["seed"] for e in episodes} == {0, 1}
     gap = [e for e in episodes if e["spec"].startswith("gap")]
