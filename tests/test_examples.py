@@ -117,7 +117,7 @@ def test_gates_vs_nskip_calibrates_pairs_and_resumes(checkpoint, tmp_path):
     args = ["--checkpoint", checkpoint, "--seeds", "2", "--out", str(tmp_path), "--gates", "gap:lookahead=8",
             "--targets", "0.3", "--nskip", "1", "2", "3", "--fixed", "fut:beta=2,lookahead=1",
             "--calibration-episodes", "1", "--calibration-iterations", "2", "--initial-from", str(guesses),
-            "--csv", str(tmp_path / "copy.csv")]
+            "--csv", str(tmp_path / "copy.csv"), "--phase-split", "10"]
     bench.main(args)
     assert (tmp_path / "copy.csv").read_text() == (tmp_path / "table.csv").read_text()
     calibration = json.loads((tmp_path / "calibration.jsonl").read_text())
