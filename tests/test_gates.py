@@ -434,17 +434,19 @@ def test_shrinking_window_follows_the_paper():
 
 @pytest.mark.parametrize("align", ["time", "plan_start"])
 @pytest.mark.parametrize("reduce", ["sum", "mean", "max"])
-def test_return_gap_against_hand_computed_shortfall(planner, align, reduce):
+@pytest.mark.parametrize("two_sided", [False, True])
+def test_return_gap_against_hand_computed_shortfall(planner, align, reduce, two_sided):
     td, cand = fut_fixture([0, 2, 4])
     la = 3
-    out = ReturnGap(1e9, la, planner=planner, align=align, reduce=reduce)(td.clone())
+    out = ReturnGap(1e9, la, planner=planner, align=align, reduce=reduce, two_sided=two_sided)(td.clone())
     obs = td[K.OBSERVATION].numpy()
     for row, i in enumerate(cand):
         gaps = []
         for j in range(min(la, H - i)):
             projected = (obs[row] + (j + 1) * DELTA.numpy()).sum()  # sum_reward of the re-projected state
             ref = i + j if align == "time" else j
-            gaps.append(td[K.PLAN_REWARD_LOC][row, ref, 0].item() - projected)
+            gap = td[K.PLAN_REWARD_LOC][row, ref, 0].item() - projected
+            gaps.append(abs(gap) if two_sided else gap)
         want = {"sum": np.sum, "mean": np.mean, "max": np.max}[reduce](gaps)
         assert out[K.GATE_SCORE][row].item() == pytest.approx(want, rel=1e-4, abs=1e-5)
 
@@ -523,6 +525,7 @@ def test_threshold_for_rate():
     (lambda: FUT(1.0, 2, scale="member"), "scale must be one of"),
     (lambda: ReturnGap(-0.1, 2), "beta must be >= 0"),
     (lambda: ReturnGap(0.1, 2, reference="state"), "reference must be one of"),
+    (lambda: ReturnGap(0.1, 2, two_sided=1), "two_sided must be True or False"),
 ])
 def test_bad_hyper_parameters(build, match):
     with pytest.raises(ValueError, match=match):

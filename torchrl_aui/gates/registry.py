@@ -36,6 +36,9 @@ def register_gate(name: str, cls: type[ReplanGate]) -> type[ReplanGate]:
 
 
 def _value(text: str):
+    words = {"true": True, "false": False}
+    if text.lower() in words:
+        return words[text.lower()]
     for cast in (int, float):
         try:
             return cast(text)
@@ -50,6 +53,8 @@ def parse_gate_spec(spec: str) -> tuple[str, dict]:
     Examples:
         >>> parse_gate_spec("fut:beta=0.5,lookahead=1")
         ('fut', {'beta': 0.5, 'lookahead': 1})
+        >>> parse_gate_spec("gap:beta=1,lookahead=10,two_sided=true")
+        ('gap', {'beta': 1, 'lookahead': 10, 'two_sided': True})
         >>> parse_gate_spec("baseline")
         ('nskip', {'n': 0})
     """

@@ -39,6 +39,13 @@ class ReturnGap(ProjectionGate):
       from the plan costs, by the model's own account. Twice the gate's model
       rows; ``align`` is ignored.
 
+    With ``two_sided=True`` the score is the absolute difference instead, so
+    a future that looks better than the reference also replans. With
+    ``align="plan_start"`` and ``reference="plan"`` that makes an equilibrium
+    test in reward units (BICHO's motivation without its KL): the plan is kept
+    while the rewards it now promises for the next steps are those it
+    promised for its first steps.
+
     ``beta`` is in the task's reward units per window (``reduce="sum"``) or
     per step (``"mean"``). The window and reduction options are
     :class:`~torchrl_aui.gates.ProjectionGate`'s; ``lookahead=H`` compares the
@@ -60,19 +67,25 @@ class ReturnGap(ProjectionGate):
         [False, False]
     """
 
-    def __init__(self, beta: float, lookahead: int, *, reference: str = "plan", **options):
+    def __init__(self, beta: float, lookahead: int, *, reference: str = "plan", two_sided: bool = False,
+                 **options):
         super().__init__(beta, lookahead, **options)
         self.reference = _choice(type(self).__name__, "reference", reference, REFERENCES)
+        if not isinstance(two_sided, bool):
+            raise ValueError(f"{type(self).__name__}: two_sided must be True or False, got {two_sided!r}")
+        self.two_sided = two_sided
         self.required = ("observation", "plan_action", "reward_loc" if reference == "plan" else "obs_loc")
 
     def step_scores(self, td, obs, window):
         if self.reference == "plan":
             reached = self.project(obs, window.actions).reward_loc[:, 0]
-            return gather_steps(td.get(self.keys["reward_loc"]), window.ref)[..., 0].to(reached) - reached
-        planned = self.executed(td, "obs_loc", window.step).to(obs)
-        both = self.project(torch.cat([obs, planned]), window.actions.repeat(2, 1, 1), noise_groups=2)
-        reached, expected = both.reward_loc[:, 0].chunk(2)
-        return expected - reached
+            expected = gather_steps(td.get(self.keys["reward_loc"]), window.ref)[..., 0].to(reached)
+        else:
+            planned = self.executed(td, "obs_loc", window.step).to(obs)
+            both = self.project(torch.cat([obs, planned]), window.actions.repeat(2, 1, 1), noise_groups=2)
+            reached, expected = both.reward_loc[:, 0].chunk(2)
+        gap = expected - reached
+        return gap.abs() if self.two_sided else gap
 
     def extra_repr(self) -> str:
-        return super().extra_repr() + f", reference={self.reference!r}"
+        return super().extra_repr() + f", reference={self.reference!r}, two_sided={self.two_sided}"
