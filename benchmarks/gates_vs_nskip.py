@@ -9,8 +9,10 @@
 Three phases, each resumable (finished work is appended to a jsonl file in
 ``--out`` and skipped when the command is run again):
 
-1. **Calibration.** For every gate family (a spec without its threshold) and
-   target rate, :func:`~torchrl_aui.gates.calibrate_threshold` picks the
+1. **Calibration.** FSA's error distribution, when an FSA gate is asked for,
+   is the model's step-0 error on its pre-training data (as in
+   ``examples/exp1.py``; ``fsa_calibration.pt``). For every gate family (a
+   spec without its threshold) and target rate, :func:`~torchrl_aui.gates.calibrate_threshold` picks the
    threshold on ``--calibration-episodes`` episodes per iteration drawn from
    seed ``--calibration-seed``; no reward is looked at
    (``calibration.jsonl``).
@@ -38,7 +40,7 @@ import torch
 from tqdm import tqdm
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "examples"))
-from exp1 import _load, parse_planner, run_episode  # noqa: E402
+from exp1 import _load, calibrate_fsa, load_fsa_errors, parse_planner, run_episode  # noqa: E402
 from paper_tables import PAPER  # noqa: E402
 
 from torchrl_aui.analysis import paired_vs_nskip  # noqa: E402
@@ -71,7 +73,7 @@ def with_threshold(family: str, value) -> str:
 
 
 def calibrate(checkpoint: str, family: str, target: float, planner_cfg: dict, episodes: int, iterations: int,
-              seed: int, initial: float, tol: float = 0.02) -> dict:
+              seed: int, initial: float, tol: float = 0.02, fsa_errors: str | None = None) -> dict:
     """One (family, target) calibration; returns its record."""
     torch.set_num_threads(1)
     w = _load(checkpoint)
@@ -79,7 +81,13 @@ def calibrate(checkpoint: str, family: str, target: float, planner_cfg: dict, ep
     planner = make_planner(w["task"], w["model"], preset)
     name, params = parse_gate_spec(family)
     thr = GATES[name].threshold_name
-    res = calibrate_threshold(make_env(w["task"]), planner, lambda v: make_gate((name, {**params, thr: v})),
+    errors = load_fsa_errors(fsa_errors) if name == "fsa" else None
+
+    def factory(value):
+        gate = make_gate((name, {**params, thr: value}))
+        return gate.calibrate(errors) if errors is not None else gate
+
+    res = calibrate_threshold(make_env(w["task"]), planner, factory,
                               target, initial=initial, steps=preset.task_horizon, episodes=episodes,
                               iterations=iterations, tol=tol, seed=seed)
     value = float(f"{res.threshold:.4g}")
@@ -229,9 +237,6 @@ def main(argv=None):
     args = p.parse_args(argv)
     torch.set_num_threads(1)
     planner_cfg = parse_planner(args.planner)
-    for family in [*args.gates, *args.fixed]:
-        if parse_gate_spec(family)[0] == "fsa":
-            raise SystemExit("FSA needs its error distribution: compare it with examples/exp1.py")
     for family in args.gates:
         make_gate(with_threshold(family, args.initial))  # fail early on a bad spec
     for spec in args.fixed:
@@ -244,6 +249,9 @@ def main(argv=None):
         raise SystemExit(f"{out} holds results of {cfg_path.read_text()}; use another --out for {config}")
     cfg_path.write_text(json.dumps(config))
 
+    fsa_path = out / "fsa_calibration.pt"
+    if any(parse_gate_spec(s)[0] == "fsa" for s in [*args.gates, *args.fixed]) and not fsa_path.exists():
+        calibrate_fsa(args.checkpoint, out)  # FSA's step-0 errors: the model on its pre-training data
     cal_log = out / "calibration.jsonl"
     calibrations = read_jsonl(cal_log, what="calibration log")
     done = {(c["family"], c["target"]) for c in calibrations}
@@ -254,7 +262,7 @@ def main(argv=None):
                 if key.startswith("beta_") and value not in ("", "nan"):
                     guesses[row["reading"], float(key[5:])] = float(value)
     todo = [(args.checkpoint, fam, t, planner_cfg, args.calibration_episodes, args.calibration_iterations,
-             args.calibration_seed, guesses.get((fam, t), args.initial), args.tolerance)
+             args.calibration_seed, guesses.get((fam, t), args.initial), args.tolerance, str(fsa_path))
             for fam in args.gates for t in args.targets if (fam, t) not in done]
     for rec in tqdm(_pool_map(_calibrate_star, todo, args.workers), total=len(todo), desc="calibration"):
         calibrations.append(rec)
@@ -268,7 +276,8 @@ def main(argv=None):
     episodes = read_jsonl(ep_log, what="episode log")
     have = {(e["spec"], e["seed"]) for e in episodes}
     seeds = range(args.first_seed, args.first_seed + args.seeds)
-    todo = [(args.checkpoint, s, seed, None, planner_cfg) for s in specs for seed in seeds if (s, seed) not in have]
+    todo = [(args.checkpoint, s, seed, str(fsa_path), planner_cfg) for s in specs for seed in seeds
+            if (s, seed) not in have]
     bar = tqdm(_pool_map(_episode_star, todo, args.workers), total=len(todo), desc="episodes")
     for rec in bar:
         episodes.append(rec)

@@ -114,27 +114,29 @@ def test_gates_vs_nskip_calibrates_pairs_and_resumes(checkpoint, tmp_path):
     bench = _load_benchmark("gates_vs_nskip")
     guesses = tmp_path / "beta_for_rate.csv"
     guesses.write_text("reading,beta_0.3,beta_0.1\ngap:lookahead=8,0.25,nan\n")
-    args = ["--checkpoint", checkpoint, "--seeds", "2", "--out", str(tmp_path), "--gates", "gap:lookahead=8",
+    args = ["--checkpoint", checkpoint, "--seeds", "2", "--out", str(tmp_path), "--gates", "gap:lookahead=8", "fsa",
             "--targets", "0.3", "--nskip", "1", "2", "3", "--fixed", "fut:beta=2,lookahead=1",
             "--calibration-episodes", "1", "--calibration-iterations", "2", "--initial-from", str(guesses),
             "--csv", str(tmp_path / "copy.csv"), "--phase-split", "10"]
     bench.main(args)
     assert (tmp_path / "copy.csv").read_text() == (tmp_path / "table.csv").read_text()
-    calibration = json.loads((tmp_path / "calibration.jsonl").read_text())
-    assert calibration["initial"] == 0.25 and calibration["history"][0][0] == 0.25
+    calibration = [json.loads(line) for line in (tmp_path / "calibration.jsonl").read_text().splitlines()]
+    gap = next(c for c in calibration if c["family"] == "gap:lookahead=8")
+    assert gap["initial"] == 0.25 and gap["history"][0][0] == 0.25
     rows = list(csv.DictReader(open(tmp_path / "table.csv")))
-    assert [r["method"] for r in rows] == ["baseline", "gap:lookahead=8", "fut:beta=2,lookahead=1 (fixed)"]
+    assert [r["method"] for r in rows] == ["baseline", "fsa", "gap:lookahead=8", "fut:beta=2,lookahead=1 (fixed)"]
     assert rows[0]["diff_mean"] == "0.0" and rows[0]["replan_rate"] == "1.0"
     assert rows[0]["wins"] == "0/2" and rows[0]["early_rate"] == rows[0]["late_rate"] == "1.0"
     episodes = [json.loads(line) for line in (tmp_path / "episodes.jsonl").read_text().splitlines()]
-    assert len(episodes) == 2 * 6 and {e["seed"] for e in episodes} == {0, 1}
+    assert len(episodes) == 2 * 7 and {e["seed"] for e in episodes} == {0, 1}
+    assert (tmp_path / "fsa_calibration.pt").exists()
     gap = [e for e in episodes if e["spec"].startswith("gap")]
     rate = sum(e["replans"] / e["steps"] for e in gap) / 2
-    assert float(rows[1]["replan_rate"]) == pytest.approx(rate)
+    assert float(rows[2]["replan_rate"]) == pytest.approx(rate)
     assert (tmp_path / "reward_vs_rate.png").stat().st_size > 0
     bench.main(args)  # resumes: nothing is rerun
-    assert len((tmp_path / "episodes.jsonl").read_text().splitlines()) == 12
-    assert len((tmp_path / "calibration.jsonl").read_text().splitlines()) == 1
+    assert len((tmp_path / "episodes.jsonl").read_text().splitlines()) == 14
+    assert len((tmp_path / "calibration.jsonl").read_text().splitlines()) == 2
     with pytest.raises(SystemExit, match="holds results"):
         bench.main([*args, "--planner", "population=12,elites=3"])
 
