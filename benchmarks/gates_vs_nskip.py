@@ -46,7 +46,7 @@ from paper_tables import PAPER  # noqa: E402
 from torchrl_aui.analysis import paired_vs_nskip  # noqa: E402
 from torchrl_aui.factory import make_planner  # noqa: E402
 from torchrl_aui.gates import GATES, calibrate_threshold, gate_label, make_gate, parse_gate_spec  # noqa: E402
-from torchrl_aui.io import append_jsonl, read_jsonl  # noqa: E402
+from torchrl_aui.io import append_jsonl, read_json, read_jsonl  # noqa: E402
 from torchrl_aui.tasks import make_env  # noqa: E402
 
 COLUMNS = ("method", "target_rate", "seeds", "replan_rate", "reward_mean", "reward_std", "nskip_reward_mean",
@@ -245,7 +245,7 @@ def main(argv=None):
     out.mkdir(parents=True, exist_ok=True)
     config = {"checkpoint": args.checkpoint, "planner": planner_cfg}
     cfg_path = out / "config.json"
-    if cfg_path.exists() and json.loads(cfg_path.read_text()) != config:
+    if cfg_path.exists() and read_json(cfg_path, what="sweep config") != config:
         raise SystemExit(f"{out} holds results of {cfg_path.read_text()}; use another --out for {config}")
     cfg_path.write_text(json.dumps(config))
 

@@ -39,6 +39,7 @@ from pathlib import Path
 
 import torch
 
+from torchrl_aui.io import read_json
 from torchrl_aui.tasks import get_task, make_env
 from torchrl_aui.training import train
 
@@ -67,7 +68,7 @@ def _random_seed(seed: int, k: int) -> int:
 def random_episodes(task, horizon: int, seed: int, n: int, cache: Path) -> tuple[list[float], float]:
     """Rewards of ``n`` uniformly random episodes of ``horizon`` steps (cached in ``cache``)."""
     key = f"seed{seed}_h{horizon}"
-    stored = json.loads(cache.read_text()) if cache.exists() else {}
+    stored = read_json(cache, what="random-episode cache", default={})
     if key in stored and len(stored[key]["rewards"]) >= n:
         return stored[key]["rewards"][:n], stored[key]["wall_time"]
     t0 = time.perf_counter()

@@ -9,13 +9,13 @@ from __future__ import annotations
 
 import argparse
 import csv
-import json
 import sys
 from pathlib import Path
 
 import numpy as np
 
 from torchrl_aui.analysis import EXP2_COLUMNS, MissingRunsError, exp2_row
+from torchrl_aui.io import read_json
 
 # Table "online results", CP block, of the paper (60 episodes, 3 runs).
 PAPER_CP = {
@@ -52,7 +52,7 @@ def main(argv=None):
     p.add_argument("--baseline", default="Baseline")
     args = p.parse_args(argv)
     root = Path(args.runs)
-    exp = json.loads((root / "experiment.json").read_text())
+    exp = read_json(root / "experiment.json", what="experiment description")
     out = Path(args.out or root / "report")
     out.mkdir(parents=True, exist_ok=True)
     try:

@@ -16,9 +16,10 @@ from tensordict import TensorDict
 from torchrl.envs import GymEnv, StepCounter
 
 from torchrl_aui import keys as K
+from torchrl_aui.gated import GatedPlanner
 from torchrl_aui.gates import FSA, NSkip, make_gate
 from torchrl_aui.gates.registry import describe_gate
-from torchrl_aui.io import LoadError, append_jsonl, load_file, read_jsonl, save_file
+from torchrl_aui.io import LoadError, append_jsonl, load_file, read_json, read_jsonl, save_file
 from torchrl_aui.models import ProbabilisticEnsemble
 from torchrl_aui.planners import CEMPlanner, EnsembleModelEnv, imagine
 from torchrl_aui.tasks import Preset, Task, make_env, register_task
@@ -157,6 +158,17 @@ def test_nonfinite_observation_raises_naming_key_and_row(batch, row, where, valu
     with pytest.raises(ValueError, match=rf"'observation' is not finite.*{where}"):
         planner(TensorDict({"observation": obs}, list(batch)))
 
+
+
+def test_nonfinite_observation_of_a_replanning_row_names_its_row_in_the_full_batch():
+    _, four = five_and_four()
+    policy = GatedPlanner(planner_of(four, 4, population=8, elites=2, iterations=1), NSkip(2))
+    td = policy(TensorDict({"observation": torch.zeros(3, 2), "is_init": torch.ones(3, 1, dtype=torch.bool)}, [3]))
+    td["is_init"] = torch.tensor([[False], [False], [True]])  # only row 2 replans (its episode restarts)
+    td["observation"][0, 0] = float("nan")  # a row that keeps its plan is not planned from
+    td["observation"][2, 1] = float("inf")
+    with pytest.raises(ValueError, match=r"GatedPlanner: 'observation' is not finite in row 2 \(1 of 1 rows"):
+        policy(td)
 
 NAN_TASK = register_task(
     dataclasses.replace(TINY, name="test_point1d_nan_reward",
@@ -391,6 +403,17 @@ def test_jsonl_without_final_newline_and_corrupt_lines(tmp_path):
     with pytest.raises(LoadError, match=r"log\.jsonl, line 2: not a JSON record"):
         read_jsonl(log)
 
+
+
+def test_json_documents_name_the_file(tmp_path, examples):
+    path = tmp_path / "experiment.json"
+    assert read_json(path, default={}) == {}
+    with pytest.raises(LoadError, match="no experiment description at"):
+        read_json(path, what="experiment description")
+    path.write_bytes(b"\x80\x81 not json")
+    report = load_example("exp2_report")
+    with pytest.raises(LoadError, match=r"experiment description .*experiment\.json is not JSON"):
+        report.main(["--runs", str(tmp_path)])
 
 def test_exp1_sweep_resumes_after_a_crash_in_the_middle_of_a_line(checkpoint, tmp_path, examples):
     exp1 = load_example("exp1")

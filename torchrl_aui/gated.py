@@ -12,6 +12,7 @@ from torchrl.envs.transforms import Compose, InitTracker, TensorDictPrimer
 
 from . import keys as K
 from .gates.base import ReplanGate
+from .planners.cem import check_finite_observation
 
 __all__ = ["GatedPlanner", "GATE_STEPS"]
 
@@ -261,6 +262,8 @@ class GatedPlanner(TensorDictModuleBase):
             pkeys = planner.keys
             reads = (pkeys["observation"], pkeys["is_init"], pkeys["plan_action"], pkeys["plan_step"])
             rows = replan.nonzero().squeeze(-1)
+            obs = td.get(pkeys["observation"]).reshape(n, -1)
+            check_finite_observation(obs, td.batch_size, pkeys["observation"], type(self).__name__, rows)
             part = planner(td.select(*reads, strict=False).reshape(n)[rows])
             for key in dict.fromkeys(planner.out_keys):
                 value = part.get(key)

@@ -7,6 +7,8 @@
   suggests loading with ``weights_only=False``.
 * :func:`save_file` writes atomically (temp file + ``os.replace``), so a
   crash leaves the previous file intact.
+* :func:`read_json` reads one JSON document (a config, a cache) and names
+  the file when it is missing or not JSON.
 * :func:`read_jsonl` / :func:`append_jsonl` keep a sweep's one-record-per-line
   log: every record is appended as one whole line and flushed to disk, and
   the reader drops (and cuts off) a half-written last line left by a crash
@@ -24,7 +26,7 @@ from typing import Any, Iterable
 
 import torch
 
-__all__ = ["LoadError", "load_file", "save_file", "read_jsonl", "append_jsonl"]
+__all__ = ["LoadError", "load_file", "save_file", "read_json", "read_jsonl", "append_jsonl"]
 
 
 class LoadError(RuntimeError):
@@ -101,6 +103,37 @@ def save_file(path: str | os.PathLike, obj: Any) -> Path:
             os.unlink(tmp)
         raise
     return path
+
+
+def read_json(path: str | os.PathLike, *, what: str = "file", default: Any = None) -> Any:
+    """The JSON document in ``path``; ``default`` when there is no file and a default is given.
+
+    Raises:
+        LoadError: the file is missing (and no ``default``), cannot be read,
+            or is not JSON; the message names the file.
+
+    Examples:
+        >>> import tempfile, pathlib
+        >>> path = pathlib.Path(tempfile.mkdtemp()) / "config.json"
+        >>> read_json(path, default={})
+        {}
+        >>> _ = path.write_text('{"seed": 0')
+        >>> read_json(path, what="config")
+        Traceback (most recent call last):
+        ...
+        torchrl_aui.io.LoadError: config ... is not JSON (Expecting ',' delimiter: line 1 column 11 (char 10))
+    """
+    path = Path(path)
+    if not path.exists():
+        if default is not None:
+            return default
+        raise LoadError(f"no {what} at {path}")
+    try:
+        return json.loads(path.read_bytes().decode("utf-8"))
+    except OSError as err:
+        raise LoadError(f"{what} {path} cannot be read: {err.strerror or err}") from err
+    except (UnicodeDecodeError, json.JSONDecodeError) as err:
+        raise LoadError(f"{what} {path} is not JSON ({err})") from None
 
 
 def read_jsonl(path: str | os.PathLike, *, what: str = "log", repair: bool = True) -> list:

@@ -18,6 +18,27 @@ from .model_env import EnsembleModelEnv
 __all__ = ["CEMPlanner"]
 
 
+def check_finite_observation(obs: torch.Tensor, batch: torch.Size, key, owner: str,
+                             rows: torch.Tensor | None = None) -> None:
+    """Raises a ``ValueError`` naming the first row to plan from whose observation is not finite.
+
+    ``obs`` is ``[prod(batch), O]``; ``rows`` (flat indices) restricts the
+    check to the rows that are planned, and the error still names the row's
+    index in ``batch``.
+    """
+    planned = obs if rows is None else obs[rows]
+    bad = (~torch.isfinite(planned).all(-1)).nonzero().squeeze(-1)
+    if not len(bad):
+        return
+    first = int(bad[0]) if rows is None else int(rows[bad[0]])
+    index = tuple(int(i) for i in torch.unravel_index(torch.tensor(first), batch)) if batch else ()
+    where = f" in row {index[0] if len(index) == 1 else index}" if index else ""
+    raise ValueError(
+        f"{owner}: {key!r} is not finite{where} ({len(bad)} of {len(planned)} rows planned): "
+        f"{obs[first].tolist()}; the env returned NaN or inf, which cannot be planned from"
+    )
+
+
 def _check_bounds(low: torch.Tensor, high: torch.Tensor) -> None:
     if not (torch.isfinite(low).all() and torch.isfinite(high).all()):
         raise ValueError(f"CEMPlanner needs finite action bounds, got low={low.tolist()}, high={high.tolist()}")
@@ -282,18 +303,7 @@ class CEMPlanner(MPCPlannerBase):
         return self.optimise(obs, self._initial_mean(td, n))
 
     def _check_finite(self, obs: torch.Tensor, batch: torch.Size) -> None:
-        bad = ~torch.isfinite(obs).all(-1)
-        if not bad.any():
-            return
-        rows = bad.nonzero().squeeze(-1)
-        first = int(rows[0])
-        index = tuple(int(i) for i in torch.unravel_index(rows[0], batch)) if batch else ()
-        where = f" in row {index[0] if len(index) == 1 else index}" if index else ""
-        raise ValueError(
-            f"CEMPlanner: {self._keys['observation']!r} is not finite{where} ({len(rows)} of "
-            f"{len(bad)} rows planned): {obs[first].tolist()}; the env returned NaN or inf, which "
-            f"cannot be planned from"
-        )
+        check_finite_observation(obs, batch, self._keys["observation"], type(self).__name__)
 
     @torch.no_grad()
     def forward(self, tensordict: TensorDictBase, tensordict_out=None, **kwargs) -> TensorDictBase:
