@@ -1,0 +1,228 @@
+"""The sweep runner: resume after a kill, a half-written log line, worker counts and backends, bad input."""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import subprocess
+import sys
+import warnings
+from collections import Counter
+from pathlib import Path
+
+import pytest
+import sweep_jobs
+
+from torchrl_aui.experiments import KEY_FIELD, JobError, SweepRunner, example_job, job_key, run_sweep
+from torchrl_aui.experiments.sweep import _start_ray
+from torchrl_aui.io import read_jsonl
+
+TESTS = str(Path(__file__).resolve().parent)
+KEY = ("setting", "seed")
+
+
+def make_jobs(calls: Path, settings=("a", "b"), seeds=range(3)) -> list[dict]:
+    return [{"setting": s, "seed": seed, "calls": str(calls)} for s in settings for seed in seeds]
+
+
+def expected(jobs: list[dict]) -> list[dict]:
+    """The records of a clean in-process run, without recording calls."""
+    return [{KEY_FIELD: job_key(job, KEY), **sweep_jobs.record_call({**job, "calls": os.devnull})} for job in jobs]
+
+
+def called(calls: Path) -> Counter:
+    return Counter((s, seed) for s, seed, _ in sweep_jobs.calls(calls))
+
+
+def logged(log: Path) -> Counter:
+    return Counter(r[KEY_FIELD] for r in read_jsonl(log))
+
+
+def test_resume_skips_finished_jobs_and_repeats_none(tmp_path):
+    calls, log = tmp_path / "calls.txt", tmp_path / "sweep.jsonl"
+    jobs = make_jobs(calls)
+    first = run_sweep(sweep_jobs.record_call, jobs[:3], log, key=KEY)
+    assert first == expected(jobs[:3])
+    new = []
+    results = run_sweep(sweep_jobs.record_call, jobs, log, key=KEY,
+                        on_result=lambda job, record: new.append((job["setting"], job["seed"], record["value"])))
+    assert results == expected(jobs)
+    assert [(s, seed) for s, seed, _ in new] == [("b", 0), ("b", 1), ("b", 2)]
+    assert [value for *_, value in new] == [r["value"] for r in results[3:]]
+    assert called(calls) == Counter((j["setting"], j["seed"]) for j in jobs)
+    assert set(logged(log).values()) == {1} and len(logged(log)) == len(jobs)
+    assert run_sweep(sweep_jobs.record_call, jobs, log, key=KEY) == results
+    assert sum(called(calls).values()) == len(jobs)
+
+
+def test_killed_sweep_resumes_without_loss_or_repeat(tmp_path):
+    calls, log = tmp_path / "calls.txt", tmp_path / "sweep.jsonl"
+    jobs = make_jobs(calls, settings=("a",), seeds=range(4))
+    code = ("import json, sys; sys.path.insert(0, sys.argv[3]); import sweep_jobs; "
+            "from torchrl_aui.experiments import run_sweep; "
+            "run_sweep(sweep_jobs.kill_on_seed, json.loads(sys.argv[1]), sys.argv[2], key=('setting', 'seed'))")
+    proc = subprocess.run([sys.executable, "-c", code, json.dumps(jobs), str(log), TESTS],
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == -signal.SIGKILL, proc.stderr
+    assert sorted(r["seed"] for r in read_jsonl(log)) == [0, 1]
+    results = run_sweep(sweep_jobs.record_call, jobs, log, key=KEY)
+    assert results == expected(jobs)
+    assert called(calls) == Counter({("a", seed): 1 for seed in range(4)})  # the killed job had not recorded
+    assert logged(log) == Counter({job_key(job, KEY): 1 for job in jobs})
+
+
+def test_half_written_last_line_resumes_without_losing_a_job(tmp_path):
+    calls, log = tmp_path / "calls.txt", tmp_path / "sweep.jsonl"
+    jobs = make_jobs(calls, settings=("a",), seeds=range(4))
+    run_sweep(sweep_jobs.record_call, jobs[:3], log, key=KEY)
+    line = json.dumps({KEY_FIELD: job_key(jobs[3], KEY), "setting": "a", "seed": 3, "value": 0.5}) + "\n"
+    with open(log, "a") as f:
+        f.write(line[: len(line) // 2])
+    with pytest.warns(UserWarning, match="incomplete"):
+        results = run_sweep(sweep_jobs.record_call, jobs, log, key=KEY)
+    assert results == expected(jobs)
+    assert called(calls) == Counter({("a", seed): 1 for seed in range(4)})
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert logged(log) == Counter({job_key(job, KEY): 1 for job in jobs})
+
+
+def test_failing_job_names_its_key_and_resume_retries_only_it(tmp_path):
+    calls, log = tmp_path / "calls.txt", tmp_path / "sweep.jsonl"
+    jobs = make_jobs(calls, settings=("a",), seeds=range(4))
+    with pytest.raises(JobError, match=r'job \{"seed":2,"setting":"a"\} failed: RuntimeError: seed 2 fails') as info:
+        run_sweep(sweep_jobs.fail_on_seed, jobs, log, key=KEY)
+    assert isinstance(info.value.__cause__, RuntimeError)
+    assert sorted(r["seed"] for r in read_jsonl(log)) == [0, 1]
+    assert run_sweep(sweep_jobs.record_call, jobs, log, key=KEY) == expected(jobs)
+    assert called(calls) == Counter({("a", seed): 1 for seed in range(4)})
+
+
+def test_two_local_workers_give_the_results_of_one(tmp_path):
+    one_calls, two_calls = tmp_path / "one.txt", tmp_path / "two.txt"
+    one = run_sweep(sweep_jobs.record_call, make_jobs(one_calls), tmp_path / "one.jsonl", key=KEY)
+    two = run_sweep(sweep_jobs.record_call, make_jobs(two_calls), tmp_path / "two.jsonl", key=KEY, workers=2,
+                    progress=True)
+    assert one == two == expected(make_jobs(one_calls))
+    assert {pid for *_, pid in sweep_jobs.calls(one_calls)} == {os.getpid()}
+    pool_pids = {pid for *_, pid in sweep_jobs.calls(two_calls)}
+    assert os.getpid() not in pool_pids and 1 <= len(pool_pids) <= 2
+    assert called(two_calls) == called(one_calls)
+
+
+def test_failing_job_in_a_worker_process_drains_the_pool(tmp_path):
+    calls, log = tmp_path / "calls.txt", tmp_path / "sweep.jsonl"
+    jobs = make_jobs(calls, settings=("a",), seeds=range(4))
+    with pytest.raises(JobError, match=r'job \{"seed":2,"setting":"a"\} failed: RuntimeError: seed 2 fails') as info:
+        run_sweep(sweep_jobs.fail_on_seed, jobs, log, key=KEY, workers=2)
+    assert "in fail_on_seed" in str(info.value.__cause__)  # the worker's traceback
+    assert {0, 1} <= {r["seed"] for r in read_jsonl(log)} <= {0, 1, 3}
+    assert run_sweep(sweep_jobs.record_call, jobs, log, key=KEY) == expected(jobs)
+    assert called(calls) == Counter({("a", seed): 1 for seed in range(4)})
+
+
+def test_ray_backend_gives_the_local_results(tmp_path, monkeypatch):
+    ray = pytest.importorskip("ray")
+    if ray.is_initialized():
+        pytest.skip("a Ray instance is already running in this process")
+    monkeypatch.setenv("PYTHONPATH", os.pathsep.join(filter(None, [TESTS, os.environ.get("PYTHONPATH")])))
+    calls, log = tmp_path / "calls.txt", tmp_path / "ray.jsonl"
+    jobs = make_jobs(calls, seeds=range(2))
+    try:
+        results = run_sweep(sweep_jobs.record_call, jobs, log, key=KEY, backend="ray", workers=2,
+                            ray_init={"logging_level": "ERROR", "log_to_driver": False})
+        assert not ray.is_initialized()  # the runner shut down the instance it started
+    finally:
+        ray.shutdown()
+    assert results == expected(jobs)
+    assert os.getpid() not in {pid for *_, pid in sweep_jobs.calls(calls)}
+    assert run_sweep(sweep_jobs.record_call, jobs, log, key=KEY, backend="ray") == results  # nothing to run
+    assert not ray.is_initialized() and called(calls) == Counter({(j["setting"], j["seed"]): 1 for j in jobs})
+
+
+@pytest.mark.parametrize("kwargs, error, match", [
+    ({"backend": "dask"}, ValueError, "unknown sweep backend 'dask'; known: 'local', 'ray'"),
+    ({"workers": 0}, ValueError, "workers must be an integer >= 1, got 0"),
+    ({"workers": 1.5}, ValueError, "got 1.5"),
+    ({"workers": True}, ValueError, "got True"),
+    ({"address": "auto"}, ValueError, "address 'auto' is for the 'ray' backend, not 'local'"),
+    ({"ray_init": "num_cpus=2"}, TypeError, "ray_init must be a dict"),
+])
+def test_bad_runner_settings_are_named(kwargs, error, match):
+    with pytest.raises(error, match=match):
+        SweepRunner(**kwargs)
+
+
+@pytest.mark.parametrize("jobs, key, error, match", [
+    ([{"seed": 0}, {"seed": 1}, {"seed": 0}], None, ValueError, r'jobs 0 and 2 have the same key \{"seed":0\}'),
+    ([{"seed": 0, "out": "x"}, {"seed": 0, "out": "y"}], ("seed",), ValueError, "jobs 0 and 1 have the same key"),
+    ([{"seed": 0}, {"seed": {1, 2}}], None, TypeError, r"job 1: job \{'seed': \{1, 2\}\} is not JSON-serialisable"),
+    ([{"seed": float("nan")}], None, TypeError, "job 0: .* is not JSON-serialisable"),
+    ([3], None, TypeError, "job 0: a job must be a dict, got int 3"),
+    ([{"seed": 0}], ("seed", "gate"), KeyError, r"job 0: job \{'seed': 0\} lacks the key fields \['gate'\]"),
+    ([{"seed": 0}], lambda job: job["seed"], TypeError, r"returned int 0, not a string"),
+])
+def test_bad_jobs_are_named(tmp_path, jobs, key, error, match):
+    with pytest.raises(error, match=match):
+        run_sweep(example_job, jobs, tmp_path / "sweep.jsonl", key=key)
+    assert not (tmp_path / "sweep.jsonl").exists()
+
+
+def test_bad_functions_and_results_are_named(tmp_path):
+    log = tmp_path / "sweep.jsonl"
+    with pytest.raises(TypeError, match="cannot be sent to spawned worker processes .* top-level function"):
+        run_sweep(lambda job: {}, [{"seed": 0}], log, workers=2)
+    with pytest.raises(TypeError, match="fn must be a function of one job, got 3"):
+        run_sweep(3, [{"seed": 0}], log)
+    with pytest.raises(TypeError, match=r'job \{"seed":0\} returned a result that is not JSON-serialisable'):
+        run_sweep(sweep_jobs.returns_a_set, [{"seed": 0}], log)
+    with pytest.raises(TypeError, match=r'job \{"seed":0\} returned list \[1\], not a dict'):
+        run_sweep(lambda job: [1], [{"seed": 0}], log)
+    with pytest.raises(ValueError, match="returned a 'job_key' field"):
+        run_sweep(lambda job: {KEY_FIELD: "x"}, [{"seed": 0}], log)
+    assert read_jsonl(log) == []
+
+
+def test_log_records_without_a_key_do_not_count(tmp_path):
+    log = tmp_path / "sweep.jsonl"
+    log.write_text(json.dumps({"setting": "a", "seed": 0, "value": 1.0}) + "\n")
+    with pytest.warns(UserWarning, match="1 record.* without a 'job_key' field"):
+        results = run_sweep(example_job, [{"setting": "a", "seed": 0}], log)
+    assert results == [{KEY_FIELD: '{"seed":0,"setting":"a"}', **example_job({"setting": "a", "seed": 0})}]
+    assert len(read_jsonl(log)) == 2
+
+
+def test_ray_missing_tells_how_to_install(tmp_path, monkeypatch):
+    monkeypatch.setitem(sys.modules, "ray", None)
+    with pytest.raises(ImportError, match=r'pip install -e "\.\[ray\]"'):
+        run_sweep(example_job, [{"seed": 0}], tmp_path / "sweep.jsonl", backend="ray")
+
+
+class FakeRay:
+    def __init__(self, initialized=False):
+        self.initialized, self.calls = initialized, []
+
+    def is_initialized(self):
+        return self.initialized
+
+    def init(self, **kwargs):
+        self.calls.append(kwargs)
+
+
+@pytest.mark.parametrize("address, initialized, started, calls", [
+    (None, False, True, [{"num_cpus": 3, "include_dashboard": False, "runtime_env": {"env_vars": {}}}]),
+    ("ray://head:10001", False, True, [{"address": "ray://head:10001", "runtime_env": {"env_vars": {}}}]),
+    ("auto", True, False, []),
+])
+def test_ray_joins_a_cluster_or_starts_a_local_instance(address, initialized, started, calls):
+    ray = FakeRay(initialized)
+    assert _start_ray(ray, 3, address, {"runtime_env": {"env_vars": {}}}) is started
+    assert ray.calls == calls
+
+
+def test_runner_flags():
+    parser = SweepRunner.add_arguments(argparse.ArgumentParser())
+    runner = SweepRunner.from_args(parser.parse_args(["--backend", "ray", "--workers", "4", "--address", "auto"]))
+    assert runner == SweepRunner(backend="ray", workers=4, address="auto", progress=True)
+    assert SweepRunner.from_args(parser.parse_args([]), progress=False) == SweepRunner()
