@@ -31,6 +31,7 @@ from __future__ import annotations
 import argparse
 import csv
 import json
+import math
 import multiprocessing as mp
 import sys
 from collections import defaultdict
@@ -149,23 +150,23 @@ def report(out: Path, calibrations: list[dict], episodes: list[dict], fixed_spec
           f"seeds won | rate before / after step {split} |",
           "|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
+        if math.isnan(r["diff_mean"]):
+            nskip_col, diff_col = "outside N-Skip's rates", ""
+        else:
+            nskip_col = f"{r['nskip_reward_mean']:.1f}"
+            diff_col = f"{r['diff_mean']:+.1f} [{r['diff_ci_low']:+.1f}, {r['diff_ci_high']:+.1f}]"
         md.append(f"| {r['method']} | {fmt(r['target_rate'])} | {r['threshold']} | {r['seeds']} | "
                   f"{r['replan_rate']:.3f} | {r['reward_mean']:.1f} ± {r['reward_std']:.1f} | "
-                  f"{r['nskip_reward_mean']:.1f} | {r['diff_mean']:+.1f} [{r['diff_ci_low']:+.1f}, "
-                  f"{r['diff_ci_high']:+.1f}] | {r['wins']} | {r['early_rate']:.2f} / {r['late_rate']:.2f} |")
+                  f"{nskip_col} | {diff_col} | {r['wins']} | {r['early_rate']:.2f} / {r['late_rate']:.2f} |")
     (out / "table.md").write_text("\n".join(md) + "\n")
     plot(out, rows, by_spec, nskip_specs, PAPER.get(task_name, {}))
     return rows
 
 
-def plot(out: Path, rows: list[dict], by_spec: dict, nskip_specs: list[str], paper: dict) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+def _draw(ax, rows: list[dict], by_spec: dict, nskip_specs: list[str], paper: dict) -> None:
     import numpy as np
+    from matplotlib.ticker import NullFormatter
 
-    fig, ax = plt.subplots(figsize=(7.5, 4.8))
     pts = []
     for spec in ["baseline", *nskip_specs]:
         eps = by_spec.get(spec)
@@ -199,11 +200,26 @@ def plot(out: Path, rows: list[dict], by_spec: dict, nskip_specs: list[str], pap
     ax.set_xscale("log")
     ax.set_xticks([5, 10, 15, 20, 30, 40, 50, 100])
     ax.set_xticklabels(["5", "10", "15", "20", "30", "40", "50", "100"])
+    ax.xaxis.set_minor_formatter(NullFormatter())
     ax.set_xlabel("replanning rate [% of steps] (log)")
     ax.set_ylabel("episode reward (mean ± std over paired seeds)")
-    ax.set_title("gates at calibrated rates against N-Skip")
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=6.5, loc="lower right")
+
+
+def plot(out: Path, rows: list[dict], by_spec: dict, nskip_specs: list[str], paper: dict) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(13, 5.2), gridspec_kw={"width_ratios": [3, 2]})
+    for ax in axes:
+        _draw(ax, rows, by_spec, nskip_specs, paper)
+    axes[0].set_title("gates at calibrated rates against N-Skip")
+    axes[0].legend(fontsize=6.5, loc="lower right")
+    axes[1].set_ylim(160, 180)
+    axes[1].set_xlim(14, 105)
+    axes[1].set_title("the same, rewards above 160")
     fig.tight_layout()
     fig.savefig(out / "reward_vs_rate.png", dpi=120)
     plt.close(fig)
