@@ -12,7 +12,7 @@ from tensordict import TensorDict
 
 from torchrl_aui import keys as K
 from torchrl_aui.gates import BICHO, CB, FSA, FUT, NSkip, ReplanGate, ReturnGap, gaussian_kl, make_gate
-from torchrl_aui.gates.calibrate import threshold_for_rate
+from torchrl_aui.gates.calibrate import pooled_threshold, threshold_for_rate
 from torchrl_aui.models import ProbabilisticEnsemble
 from torchrl_aui.planners import CEMPlanner, EnsembleModelEnv
 
@@ -500,6 +500,19 @@ def test_threshold_for_rate():
     assert threshold_for_rate(scores, 1, 5, 0.2, strict=False) == 4.0
     assert threshold_for_rate(scores, 1, 5, 1.0, strict=True) == 1.0
 
+
+
+def test_pooled_threshold_fits_a_monotone_rate_curve_before_choosing():
+    # FSA's measured points on Cartpole: a failing swing-up (c 0.9923) replans as
+    # rarely as the working 0.9664 but one later point (0.9764) reads lower still
+    points = [(0.9214, 0.206), (0.9664, 0.150), (0.9764, 0.119), (0.9768, 0.1675), (0.9923, 0.126)]
+    assert pooled_threshold(points, 0.15) == (0.9664, 0.150)
+    fitted = dict(pooled_threshold(points, t) for t in (0.206, 0.126))
+    assert fitted == {0.9214: 0.206, 0.9923: 0.126}
+    assert pooled_threshold([(2.0, 0.3), (1.0, 0.3)], 0.3) == (1.0, 0.3)  # a tie: the stricter
+    assert pooled_threshold([(1.0, 0.1), (2.0, 0.3)], 0.2) == (1.0, 0.2)  # out of order: pooled
+    with pytest.raises(ValueError, match="no"):
+        pooled_threshold([], 0.1)
 
 # --------------------------------------------------------------- bad input
 @pytest.mark.parametrize("build, match", [

@@ -5,7 +5,7 @@ See ``docs/gates.md`` for the semantics and how to add a gate.
 """
 from .base import DEFAULT_GATE_KEYS, GateDecision, ReplanGate
 from .bicho import BICHO
-from .calibrate import CalibrationResult, calibrate_threshold
+from .calibrate import CalibrationResult, calibrate_threshold, pooled_threshold
 from .cb import CB
 from .fsa import FSA
 from .fut import FUT
@@ -29,6 +29,7 @@ __all__ = [
     "gaussian_kl",
     "CalibrationResult",
     "calibrate_threshold",
+    "pooled_threshold",
     "GATES",
     "make_gate",
     "parse_gate_spec",

@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Callable
+from typing import Callable, Iterable
 
 import torch
 from tensordict import TensorDictBase
@@ -11,7 +11,7 @@ from torchrl.envs import EnvBase
 
 from .base import ReplanGate
 
-__all__ = ["CalibrationResult", "calibrate_threshold", "threshold_for_rate"]
+__all__ = ["CalibrationResult", "calibrate_threshold", "pooled_threshold", "threshold_for_rate"]
 
 
 @dataclass
@@ -60,6 +60,42 @@ def threshold_for_rate(scores: torch.Tensor, forced: int, steps: int, target: fl
         return math.nextafter(low, -math.inf) if not strict else low
     value = float(scores[m - want - 1])
     return math.nextafter(value, math.inf) if strict else value
+
+
+def pooled_threshold(points: Iterable[tuple[float, float]], target: float) -> tuple[float, float]:
+    """The measured threshold whose rate, on a monotone fit of all the points, is closest to ``target``.
+
+    ``points`` are ``(threshold, rate)`` pairs measured on the same
+    calibration episodes, e.g. the histories of several
+    :func:`calibrate_threshold` searches of one gate family. A looser
+    threshold never replans more in expectation, but a measured rate can be
+    out of order: a threshold that makes an episode fail may replan as often
+    as a stricter one that does not. The rates are fitted by a non-increasing
+    step function (isotonic regression, pool-adjacent-violators, each point
+    weighted equally) and the threshold whose fitted rate is closest to
+    ``target`` is returned with that fitted rate; a tie goes to the stricter
+    (smaller) threshold.
+
+    Examples:
+        >>> pooled_threshold([(0.9, 0.21), (0.95, 0.15), (0.97, 0.12), (0.98, 0.17), (0.99, 0.12)], 0.15)
+        (0.95, 0.15)
+    """
+    pts = sorted((float(t), float(r)) for t, r in points)
+    if not pts:
+        raise ValueError("pooled_threshold: got no (threshold, rate) points")
+    blocks: list[list[tuple[float, float]]] = []
+    for pt in pts:
+        blocks.append([pt])
+        while len(blocks) > 1 and _mean_rate(blocks[-2]) < _mean_rate(blocks[-1]):
+            last = blocks.pop()
+            blocks[-1].extend(last)
+    fitted = [(t, _mean_rate(block)) for block in blocks for t, _ in block]
+    threshold, rate = min(fitted, key=lambda tr: (abs(tr[1] - target), tr[0]))
+    return threshold, rate
+
+
+def _mean_rate(block: list[tuple[float, float]]) -> float:
+    return sum(r for _, r in block) / len(block)
 
 
 def _secant(history: list[tuple[float, float]], target: float, proposal: float) -> float:
