@@ -2,9 +2,11 @@
 
     python benchmarks/gates_vs_nskip.py --checkpoint runs/exp1_model/h200/checkpoint_ep25.pt \\
         --planner population=200,elites=20,iterations=5,particles=10 \\
-        --gates "bicho:lookahead=20,align=plan_start,reduce=mean" "gap:lookahead=25" \\
+        --gates "fut:lookahead=1" "bicho:lookahead=20,align=plan_start,window=shrinking" fsa \\
         --targets 0.4 0.3 0.2 0.15 0.1 --fixed "bicho:beta=64,lookahead=20" "fut:beta=4,lookahead=1" \\
-        --seeds 10 --workers 2 --out docs/results/gates_vs_nskip_cartpole
+        --seeds 10 --workers 2 --out runs/gates_vs_nskip_cartpole
+
+(docs/results.md has the exact commands of the committed tables.)
 
 Three phases, each resumable (finished work is appended to a jsonl file in
 ``--out`` and skipped when the command is run again):
@@ -15,7 +17,12 @@ Three phases, each resumable (finished work is appended to a jsonl file in
    spec without its threshold) and target rate, :func:`~torchrl_aui.gates.calibrate_threshold` picks the
    threshold on ``--calibration-episodes`` episodes per iteration drawn from
    seed ``--calibration-seed``; no reward is looked at
-   (``calibration.jsonl``).
+   (``calibration.jsonl``). With ``--grid v1 v2 ...`` each family is run
+   once at every grid threshold instead (``grid.jsonl``), and each target
+   gets the grid threshold that :func:`~torchrl_aui.gates.pooled_threshold`
+   chooses from all of them: a search per target stops at the first value
+   within the tolerance, which can lie beyond a cliff that the rate does not
+   show (FSA on Cartpole).
 2. **Episodes.** PETS, N-Skip for every ``--nskip`` n, each calibrated gate
    and each ``--fixed`` spec (a gate with its threshold set, e.g. the paper's
    rows at the paper's β) run on the same ``--seeds`` episodes (env seeds
@@ -46,7 +53,8 @@ from paper_tables import PAPER  # noqa: E402
 
 from torchrl_aui.analysis import paired_vs_nskip  # noqa: E402
 from torchrl_aui.factory import make_planner  # noqa: E402
-from torchrl_aui.gates import GATES, calibrate_threshold, gate_label, make_gate, parse_gate_spec  # noqa: E402
+from torchrl_aui.gates import (  # noqa: E402
+    GATES, calibrate_threshold, gate_label, make_gate, parse_gate_spec, pooled_threshold)
 from torchrl_aui.io import append_jsonl, read_json, read_jsonl  # noqa: E402
 from torchrl_aui.tasks import make_env  # noqa: E402
 
@@ -94,6 +102,36 @@ def calibrate(checkpoint: str, family: str, target: float, planner_cfg: dict, ep
     value = float(f"{res.threshold:.4g}")
     return {"family": family, "target": target, "threshold": value, "calibration_rate": res.rate,
             "episodes": episodes, "initial": initial, "history": res.history, "spec": with_threshold(family, value)}
+
+
+def grid_calibrations(args, planner_cfg: dict, out: Path, fsa_path: str, done: set) -> list[dict]:
+    """``--grid``: the rate at every grid threshold, then each target's threshold by :func:`pooled_threshold`.
+
+    Every grid value is run once on the calibration episodes (``grid.jsonl``,
+    resumable); the records of the chosen thresholds are appended to
+    ``calibration.jsonl`` and returned.
+    """
+    grid_log = out / "grid.jsonl"
+    measured = read_jsonl(grid_log, what="grid log")
+    have = {(g["family"], g["initial"]) for g in measured}
+    todo = [(args.checkpoint, fam, 0.5, planner_cfg, args.calibration_episodes, 1, args.calibration_seed, value,
+             args.tolerance, fsa_path) for fam in args.gates for value in args.grid if (fam, value) not in have]
+    for rec in tqdm(_pool_map(_calibrate_star, todo, args.workers), total=len(todo), desc="grid"):
+        measured.append(rec)
+        append_jsonl(grid_log, rec)
+    chosen = []
+    for fam in args.gates:
+        points = [tuple(g["history"][0]) for g in measured if g["family"] == fam]
+        for target in args.targets:
+            if (fam, target) in done:
+                continue
+            value, rate = pooled_threshold(points, target)
+            rec = {"family": fam, "target": target, "threshold": value, "calibration_rate": rate,
+                   "episodes": args.calibration_episodes, "initial": None, "history": sorted(points),
+                   "spec": with_threshold(fam, value), "rule": "grid, pooled_threshold"}
+            append_jsonl(out / "calibration.jsonl", rec)
+            chosen.append(rec)
+    return chosen
 
 
 def _calibrate_star(args):
@@ -242,6 +280,9 @@ def main(argv=None):
     p.add_argument("--calibration-seed", type=int, default=0)
     p.add_argument("--tolerance", type=float, default=0.02, help="calibration stops within this of the target")
     p.add_argument("--initial", type=float, default=1.0, help="first threshold tried by every calibration")
+    p.add_argument("--grid", type=float, nargs="*", default=[],
+                   help="instead of a search per target: run every family once at each of these thresholds on "
+                        "the calibration episodes and choose each target's by a monotone fit of all of them")
     p.add_argument("--initial-from", default=None,
                    help="beta_for_rate.csv of benchmarks/gate_readings.py: its open-loop threshold for a family "
                         "and target, where it has one, is the first one tried")
@@ -277,9 +318,11 @@ def main(argv=None):
             for key, value in row.items():
                 if key.startswith("beta_") and value not in ("", "nan"):
                     guesses[row["reading"], float(key[5:])] = float(value)
+    if args.grid:
+        calibrations += grid_calibrations(args, planner_cfg, out, str(fsa_path), done)
     todo = [(args.checkpoint, fam, t, planner_cfg, args.calibration_episodes, args.calibration_iterations,
              args.calibration_seed, guesses.get((fam, t), args.initial), args.tolerance, str(fsa_path))
-            for fam in args.gates for t in args.targets if (fam, t) not in done]
+            for fam in args.gates for t in args.targets if (fam, t) not in done and not args.grid]
     for rec in tqdm(_pool_map(_calibrate_star, todo, args.workers), total=len(todo), desc="calibration"):
         calibrations.append(rec)
         append_jsonl(cal_log, rec)

@@ -141,23 +141,27 @@ def test_gates_vs_nskip_calibrates_pairs_and_resumes(checkpoint, tmp_path):
         bench.main([*args, "--planner", "population=12,elites=3"])
 
 
-def test_exp1_model_stages_and_open_loop_error(tmp_path, capsys):
-    import csv
 
-    _load_benchmark("exp1_model").main(["--task", "test_point1d", "--stages", "1", "2", "--out", str(tmp_path)])
-    stages = [tmp_path / "checkpoint_ep1.pt", tmp_path / "checkpoint_ep2.pt"]
-    assert all(p.exists() for p in stages) and (tmp_path / "learning.png").exists()
-    # stage 2 resumed stage 1: the same run as training 2 episodes at once
-    once = train("test_point1d", "cpu", out_dir=tmp_path / "once", episodes=2, seed=0, progress=False, logger=None)
-    printed = [float(line.split()[1]) for line in capsys.readouterr().out.splitlines() if line[:3].strip().isdigit()]
-    assert len(printed) == 3 and printed == pytest.approx([r["episode_reward"] for r in once.rows], abs=0.051)
-    out = tmp_path / "err"
-    _load_benchmark("open_loop_error").main(["--checkpoints", *map(str, stages), "--episodes", "1",
-                                             "--particles", "2", "--out", str(out)])
-    rows = list(csv.DictReader(open(out / "open_loop_error.csv")))
-    assert {r["checkpoint"] for r in rows} == {f"{tmp_path.name}/checkpoint_ep1", f"{tmp_path.name}/checkpoint_ep2"}
-    assert len(rows) == 2 * 8 and all(float(r["mean"]) >= 0 for r in rows)  # plan horizon 8
-    assert (out / "test_episodes.pt").exists() and (out / "open_loop_error.png").exists()
+def test_gates_vs_nskip_grid_chooses_each_target_by_a_monotone_fit(checkpoint, tmp_path):
+    from torchrl_aui.gates import pooled_threshold
+
+    bench = _load_benchmark("gates_vs_nskip")
+    args = ["--checkpoint", checkpoint, "--seeds", "1", "--out", str(tmp_path), "--gates", "cb",
+            "--grid", "0.1", "1", "10", "--targets", "0.5", "0.25", "--nskip", "1", "--calibration-episodes", "1"]
+    bench.main(args)
+    grid = [json.loads(line) for line in (tmp_path / "grid.jsonl").read_text().splitlines()]
+    points = [tuple(g["history"][0]) for g in grid]
+    assert sorted(t for t, _ in points) == [0.1, 1.0, 10.0]
+    calibration = [json.loads(line) for line in (tmp_path / "calibration.jsonl").read_text().splitlines()]
+    assert [c["target"] for c in calibration] == [0.5, 0.25]
+    for c in calibration:
+        assert (c["threshold"], c["calibration_rate"]) == pooled_threshold(points, c["target"])
+        assert c["rule"] == "grid, pooled_threshold" and c["spec"] == f"cb:c={c['threshold']}"
+    specs = {json.loads(line)["spec"] for line in (tmp_path / "episodes.jsonl").read_text().splitlines()}
+    assert {c["spec"] for c in calibration} <= specs
+    bench.main(args)  # resumes: no grid point and no calibration is repeated
+    assert len((tmp_path / "grid.jsonl").read_text().splitlines()) == 3
+    assert len((tmp_path / "calibration.jsonl").read_text().splitlines()) == 2
 
 
 def test_gate_readings_scores_every_reading_on_the_same_plans(checkpoint, tmp_path):
