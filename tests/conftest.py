@@ -1,6 +1,9 @@
 """Shared fixtures: single-threaded torch, fixed seeds, tiny hand-made models and a tiny task."""
 from __future__ import annotations
 
+import importlib.util
+from pathlib import Path
+
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -9,12 +12,23 @@ from torchrl.envs import GymEnv
 
 from torchrl_aui.models import ProbabilisticEnsemble
 from torchrl_aui.tasks import Preset, Task, register_task
+from torchrl_aui.training import train
 
 torch.set_num_threads(1)
 
 BATCH_SHAPES = [(), (1,), (3,)]
 
 TINY_ID = "torchrl_aui_test/Point1D-v0"
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def load_script(folder: str, name: str):
+    """The module of ``<repo>/<folder>/<name>.py`` (an example or a benchmark script)."""
+    spec = importlib.util.spec_from_file_location(name, ROOT / folder / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
 
 
 class Point1D(gym.Env):
@@ -122,3 +136,17 @@ def deterministic_ensemble():
         return pin_log_variance(model)
 
     return make
+
+
+@pytest.fixture(scope="module")
+def checkpoint(tmp_path_factory):
+    """A checkpoint of the tiny task after one planner episode (one per test module)."""
+    out = tmp_path_factory.mktemp("pretrained")
+    train("test_point1d", "cpu", out_dir=out, episodes=1, seed=0, progress=False, logger=None)
+    return str(out / "checkpoint.pt")
+
+
+@pytest.fixture
+def examples(monkeypatch):
+    """``examples/`` on ``sys.path``, as when a script is run from its folder."""
+    monkeypatch.syspath_prepend(str(ROOT / "examples"))

@@ -1,15 +1,12 @@
 """The paper's table columns on synthetic runs with known answers, and the reports' refusals."""
 import csv
 import math
-import importlib.util
 import json
-from pathlib import Path
 
 import pytest
+from conftest import load_script
 
 from torchrl_aui.analysis import MissingRunsError, exp1_row, exp2_row, prediction_errors, skip_runs
-
-ROOT = Path(__file__).resolve().parents[1]
 
 
 def _rows(rewards, replan_rates, iteration_time, plan_time, steps=100):
@@ -59,9 +56,7 @@ def test_exp2_row_refuses_incomplete():
 
 
 def test_exp2_report_names_missing_runs(tmp_path):
-    spec = importlib.util.spec_from_file_location("exp2_report", ROOT / "examples" / "exp2_report.py")
-    report = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(report)
+    report = load_script("examples", "exp2_report")
     (tmp_path / "experiment.json").write_text(json.dumps(
         {"task": "pets_cartpole", "preset": "cpu", "episodes": 2, "seeds": [0, 1],
          "methods": {"Baseline": "baseline", "NSKIP3": "nskip:n=3"}}))

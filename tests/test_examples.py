@@ -1,32 +1,17 @@
 """The example scripts run end to end on the tiny task (CleanRL-style smoke tests)."""
-import importlib.util
 import json
-from pathlib import Path
 
 import pytest
-
-from torchrl_aui.training import train
-
-ROOT = Path(__file__).resolve().parents[1]
+from conftest import load_script
 
 
 @pytest.fixture(autouse=True)
-def _examples_on_path(monkeypatch):
-    monkeypatch.syspath_prepend(str(ROOT / "examples"))  # as when a script is run from its folder
+def _examples_on_path(examples):
+    pass
 
 
 def load_example(name):
-    spec = importlib.util.spec_from_file_location(name, ROOT / "examples" / f"{name}.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
-@pytest.fixture(scope="module")
-def checkpoint(tmp_path_factory):
-    out = tmp_path_factory.mktemp("pretrained")
-    train("test_point1d", "cpu", out_dir=out, episodes=1, seed=0, progress=False, logger=None)
-    return str(out / "checkpoint.pt")
+    return load_script("examples", name)
 
 
 def test_exp1_sweep_tables_and_resume(checkpoint, tmp_path):
@@ -88,9 +73,7 @@ def test_calibrate_nskip_and_resume(checkpoint, tmp_path):
 
 
 def test_fut_kl_terms_covers_every_plan_age(checkpoint, capsys):
-    spec = importlib.util.spec_from_file_location("fut_kl_terms", ROOT / "benchmarks" / "fut_kl_terms.py")
-    bench = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(bench)
+    bench = _load_benchmark("fut_kl_terms")
     bench.main(["--checkpoint", checkpoint, "--seeds", "1"])
     rows = [line.split("|")[1:-1] for line in capsys.readouterr().out.splitlines()[2:]]
     assert [int(r[0]) for r in rows] == list(range(1, 8))  # plan horizon 8: ages 1..7
@@ -102,10 +85,7 @@ def test_fut_kl_terms_covers_every_plan_age(checkpoint, capsys):
 
 
 def _load_benchmark(name):
-    spec = importlib.util.spec_from_file_location(name, ROOT / "benchmarks" / f"{name}.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_script("benchmarks", name)
 
 
 def test_gates_vs_nskip_calibrates_pairs_and_resumes(checkpoint, tmp_path):

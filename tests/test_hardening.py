@@ -4,14 +4,12 @@ from __future__ import annotations
 
 import csv
 import dataclasses
-import importlib.util
 import json
 import warnings
-from pathlib import Path
 
 import pytest
 import torch
-from conftest import TINY, Point1D, pin_log_variance
+from conftest import TINY, Point1D, load_script, pin_log_variance
 from tensordict import TensorDict
 from torchrl.envs import GymEnv, StepCounter
 
@@ -22,12 +20,11 @@ from torchrl_aui.gates.registry import describe_gate
 from torchrl_aui.io import LoadError, append_jsonl, load_file, read_json, read_jsonl, save_file
 from torchrl_aui.models import ProbabilisticEnsemble
 from torchrl_aui.planners import CEMPlanner, EnsembleModelEnv, imagine
-from torchrl_aui.tasks import Preset, Task, make_env, register_task
+from torchrl_aui.tasks import Task, make_env, register_task
 from torchrl_aui.tasks.base import check_task_horizon, env_episode_length
 from torchrl_aui.training import CheckpointError, load_checkpoint, save_checkpoint, train
 from torchrl_aui.training.online import METRICS
 
-ROOT = Path(__file__).resolve().parents[1]
 BAD = 2  # the poisoned member
 HEALTHY = [0, 1, 3, 4]
 
@@ -348,22 +345,7 @@ def test_safe_loader_names_the_file_and_never_advises_weights_only_false(tmp_pat
 
 
 def load_example(name):
-    spec = importlib.util.spec_from_file_location(name, ROOT / "examples" / f"{name}.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
-@pytest.fixture(scope="module")
-def checkpoint(tmp_path_factory):
-    out = tmp_path_factory.mktemp("pretrained")
-    train("test_point1d", "cpu", out_dir=out, episodes=1, seed=0, progress=False, logger=None)
-    return str(out / "checkpoint.pt")
-
-
-@pytest.fixture
-def examples(monkeypatch):
-    monkeypatch.syspath_prepend(str(ROOT / "examples"))
+    return load_script("examples", name)
 
 
 @pytest.mark.parametrize("kind", ["hostile", "truncated", "junk"])
