@@ -99,13 +99,14 @@ def make_gate(spec: str | tuple[str, dict], **overrides) -> ReplanGate:
         raise KeyError(f"unknown gate {name!r}; known gates: {sorted(GATES) + ['baseline']}")
     cls = GATES[name]
     params.update(overrides)
-    types = _param_types(cls)
+    init = _init_params(cls)
+    types = _param_types(init)
     accepted = list(types)
     takes = ", ".join(f"{k} ({t})" if t else k for k, t in types.items())
     unknown = sorted(set(params) - set(accepted))
     if unknown:
         raise TypeError(f"gate spec {text!r}: gate {name!r} takes {accepted}, got unknown {unknown}")
-    missing = [k for k in _required_params(cls) if k not in params]
+    missing = [p.name for p in init if p.default is inspect.Parameter.empty and p.name not in params]
     if missing:
         raise TypeError(f"gate spec {text!r}: gate {name!r} needs {missing}; it takes {takes}")
     for key, value in params.items():
@@ -150,10 +151,10 @@ def _accepted_params(cls: type) -> list[str]:
     return [p.name for p in _init_params(cls)]
 
 
-def _param_types(cls: type) -> dict[str, str]:
-    """``{name: annotation text}`` of what ``cls(...)`` accepts (``""`` where unannotated)."""
+def _param_types(init: list[inspect.Parameter]) -> dict[str, str]:
+    """``{name: annotation text}`` of the parameters ``init`` (``""`` where unannotated)."""
     out = {}
-    for p in _init_params(cls):
+    for p in init:
         ann = p.annotation
         if ann is inspect.Parameter.empty:
             ann = ""
@@ -162,9 +163,6 @@ def _param_types(cls: type) -> dict[str, str]:
         out[p.name] = ann
     return out
 
-
-def _required_params(cls: type) -> list[str]:
-    return [p.name for p in _init_params(cls) if p.default is inspect.Parameter.empty]
 
 
 _PLAIN = (type(None), bool, int, float, str)

@@ -368,12 +368,13 @@ def _run_fields(task: Task, preset: Preset, seed: int, gate: ReplanGate, device,
     run = {"task": task.name, "seed": seed, "gate": describe_gate(gate), "device": str(torch.device(device))}
     if isinstance(gate, FSA):
         run["fsa_window"] = fsa_window
-    run.update({f"preset.{k}": _plain(v) for k, v in dataclasses.asdict(preset).items()})
+    run.update(_preset_fields(dataclasses.asdict(preset)))
     return run
 
 
-def _plain(value):
-    return list(value) if isinstance(value, tuple) else value
+def _preset_fields(preset: dict) -> dict:
+    """``{"preset.<field>": value}`` with tuples as lists, as they read back from a checkpoint."""
+    return {f"preset.{k}": list(v) if isinstance(v, tuple) else v for k, v in preset.items()}
 
 
 def _check_same_run(path: Path, ckpt: dict, run: dict) -> None:
@@ -385,7 +386,7 @@ def _check_same_run(path: Path, ckpt: dict, run: dict) -> None:
     stored = ckpt.get("run")
     if stored is None:
         stored = {"task": ckpt.get("task"), "seed": ckpt.get("seed")}
-        stored.update({f"preset.{k}": _plain(v) for k, v in ckpt.get("preset", {}).items()})
+        stored.update(_preset_fields(ckpt.get("preset", {})))
         names = list(stored)
     else:
         names = list(dict.fromkeys([*run, *stored]))
