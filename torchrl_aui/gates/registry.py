@@ -164,7 +164,6 @@ def _param_types(init: list[inspect.Parameter]) -> dict[str, str]:
     return out
 
 
-
 _PLAIN = (type(None), bool, int, float, str)
 _BOUND = {"planner"}
 
