@@ -26,6 +26,7 @@ from exp1 import parse_planner  # noqa: E402
 from torchrl_aui.factory import make_planner  # noqa: E402
 from torchrl_aui.gated import GatedPlanner  # noqa: E402
 from torchrl_aui.gates import FUT  # noqa: E402
+from torchrl_aui.gates.fut import SCALES  # noqa: E402
 from torchrl_aui.tasks import make_env  # noqa: E402
 from torchrl_aui.training import load_pretrained  # noqa: E402
 
@@ -35,7 +36,8 @@ def main(argv=None):
     p.add_argument("--checkpoint", required=True)
     p.add_argument("--seeds", type=int, default=3)
     p.add_argument("--planner", default=None, help="planner overrides, as for examples/exp1.py")
-    p.add_argument("--scale", default="mixture", help="FUT's plan variance: mixture (whose KL grows with age) or model")
+    p.add_argument("--scale", default="mixture", choices=SCALES,
+                   help="FUT's plan variance: mixture (whose KL grows with age) or model")
     args = p.parse_args(argv)
     torch.set_num_threads(1)
     task, preset, model, _ = load_pretrained(args.checkpoint)
