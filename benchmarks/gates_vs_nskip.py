@@ -14,7 +14,7 @@ Three phases, each resumable (finished work is appended to a jsonl file in
 1. **Calibration.** FSA's error distribution, when an FSA gate is asked for,
    is the model's step-0 error on its pre-training data (as in
    ``examples/exp1.py``; ``fsa_calibration.pt``). For every gate family (a
-   spec without its threshold) and target rate, :func:`~torchrl_aui.gates.calibrate_threshold` picks the
+   spec without its threshold) and target rate, :func:`~torchrl_aui.experiments.calibrate_threshold` picks the
    threshold on ``--calibration-episodes`` episodes per iteration drawn from
    seed ``--calibration-seed``; no reward is looked at
    (``calibration.jsonl``). With ``--grid v1 v2 ...`` each family is run
@@ -53,8 +53,8 @@ from paper_tables import PAPER  # noqa: E402
 
 from torchrl_aui.analysis import paired_vs_nskip  # noqa: E402
 from torchrl_aui.factory import make_planner  # noqa: E402
-from torchrl_aui.gates import (  # noqa: E402
-    GATES, calibrate_threshold, gate_label, make_gate, parse_gate_spec, pooled_threshold)
+from torchrl_aui.experiments import calibrate_threshold  # noqa: E402
+from torchrl_aui.gates import GATES, gate_label, make_gate, parse_gate_spec, pooled_threshold  # noqa: E402
 from torchrl_aui.io import append_jsonl, read_json, read_jsonl  # noqa: E402
 from torchrl_aui.tasks import make_env  # noqa: E402
 

@@ -4,7 +4,7 @@
         --gates fut:lookahead=1 bicho:lookahead=10 --targets 0.5 0.25 0.1 \
         --out docs/results/calibration_cartpole
 
-For every gate and target it runs :func:`torchrl_aui.gates.calibrate_threshold`
+For every gate and target it runs :func:`torchrl_aui.experiments.calibrate_threshold`
 on ``--episodes`` calibration episodes (the same seeds for every threshold
 tried), then runs ``--check-seeds`` new episodes (seeds 1000..) with the chosen
 threshold and reports the rate reached there. Each finished (gate, target) is
@@ -27,7 +27,8 @@ from tqdm import tqdm
 
 from torchrl_aui.factory import make_planner
 from torchrl_aui.gated import GatedPlanner
-from torchrl_aui.gates import GATES, calibrate_threshold, gate_label, make_gate, parse_gate_spec
+from torchrl_aui.experiments import calibrate_threshold
+from torchrl_aui.gates import GATES, gate_label, make_gate, parse_gate_spec
 from torchrl_aui.io import append_jsonl, read_jsonl
 from torchrl_aui.tasks import make_env
 from torchrl_aui.training import load_pretrained

@@ -12,7 +12,8 @@ from torchrl_aui import keys as K
 from torchrl_aui import make_env
 from torchrl_aui.factory import make_planner
 from torchrl_aui.gated import GATE_STEPS, GatedPlanner
-from torchrl_aui.gates import CB, FSA, FUT, NSkip, ReplanGate, calibrate_threshold
+from torchrl_aui.experiments import calibrate_threshold
+from torchrl_aui.gates import CB, FSA, FUT, NSkip, ReplanGate
 from torchrl_aui.models import ProbabilisticEnsemble
 from torchrl_aui.planners import CEMPlanner, EnsembleModelEnv
 from torchrl_aui.tasks import get_task

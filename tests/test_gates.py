@@ -580,7 +580,7 @@ def test_docs_examples_run():
 
 
 def test_calibration_secant_step():
-    from torchrl_aui.gates.calibrate import _secant
+    from torchrl_aui.experiments.calibration import _secant
 
     # rate falls by 0.21 per doubling: reaching 0.25 from 0.35 needs 2 * 2 ** (0.10 / 0.21)
     assert _secant([(1.0, 0.56), (2.0, 0.35)], 0.25, 2.3) == pytest.approx(2.0 * 2 ** (0.10 / 0.21))

@@ -202,7 +202,7 @@ def test_resume_refuses_another_run_listing_every_difference(tmp_path):
     assert "gate: 'NSkip(n=0)' in the checkpoint, 'NSkip(n=3)' now" in message
     assert "preset.population: 30 in the checkpoint, 20 now" in message
     assert message.count(" in the checkpoint, ") == 3
-    with pytest.raises(CheckpointError, match="fsa_window: '\\(not set\\)' in the checkpoint, 2000 now"):
+    with pytest.raises(CheckpointError, match="refit_window: '\\(not set\\)' in the checkpoint, 2000 now"):
         _run(tmp_path, seed=0, episodes=2, gate="fsa:c=0.9", resume=True)
 
 

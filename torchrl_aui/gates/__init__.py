@@ -5,7 +5,7 @@ See ``docs/gates.md`` for the semantics and how to add a gate.
 """
 from .base import DEFAULT_GATE_KEYS, GateDecision, ReplanGate
 from .bicho import BICHO
-from .calibrate import CalibrationResult, calibrate_threshold, pooled_threshold
+from .calibrate import pooled_threshold, threshold_for_rate
 from .cb import CB
 from .fsa import FSA
 from .fut import FUT
@@ -27,9 +27,8 @@ __all__ = [
     "ProjectionGate",
     "KLProjectionGate",
     "gaussian_kl",
-    "CalibrationResult",
-    "calibrate_threshold",
     "pooled_threshold",
+    "threshold_for_rate",
     "GATES",
     "make_gate",
     "parse_gate_spec",

@@ -97,12 +97,23 @@ class ReplanGate(TensorDictModuleBase):
       entries) or ``[*B, D]`` (``observation``) before calling it.
     * ``threshold_name``: the name of the hyper-parameter that sets how much
       the gate trusts (``"c"``, ``"beta"``, ``"n"``); used by
-      :func:`~torchrl_aui.gates.calibrate.calibrate_threshold`.
+      :func:`~torchrl_aui.experiments.calibrate_threshold`.
     * ``strict``: the plan is trusted iff ``score < threshold`` (True) or
       ``score <= threshold`` (False), in the units of
       :meth:`threshold_from_score`.
     * ``needs_planner``: the gate re-projects through the planner's model and
       must be bound to it (:meth:`bind`).
+    * ``initial_threshold``: where a threshold search of a gate spec starts
+      (Experiment I and the calibration experiment pass it to
+      :func:`~torchrl_aui.experiments.calibrate_threshold`), in the units of
+      :attr:`threshold_name`.
+
+    What a trainer, a calibration or a sweep needs to know about a gate is
+    asked of the gate itself, never by its class or registry name:
+    :meth:`on_model_update` (the model was refitted: a gate that learns from
+    the model refits here, FSA does), :attr:`refits_on_model_update`,
+    :attr:`initial_threshold` and :meth:`label` (the row label of a spec in
+    tables and figures).
 
     Examples:
         >>> import torch
@@ -126,6 +137,7 @@ class ReplanGate(TensorDictModuleBase):
     threshold_name: str = ""
     strict: bool = False
     needs_planner: bool = False
+    initial_threshold: float = 1.0
 
     def __init__(self):
         super().__init__()
@@ -193,6 +205,37 @@ class ReplanGate(TensorDictModuleBase):
     def bind(self, planner) -> "ReplanGate":
         """Lets the gate use the planner's components; a no-op unless :attr:`needs_planner`."""
         return self
+
+    def on_model_update(self, model, data: TensorDictBase) -> None:
+        """Called after the world model was (re)fitted; a no-op by default.
+
+        A gate whose decisions depend on the model's errors refits here
+        (:class:`~torchrl_aui.gates.FSA` recomputes its step-0 error sample).
+        The online trainer calls it after every model fit with the most
+        recent transitions; Experiment I calls it once with the pre-trained
+        model and the planner-collected part of its training data.
+
+        Args:
+            model: the :class:`~torchrl_aui.models.ProbabilisticEnsemble`.
+            data: a flat tensordict of transitions with ``"observation"``,
+                ``"action"`` and ``("next", "observation")``.
+        """
+
+    @property
+    def refits_on_model_update(self) -> bool:
+        """Whether this gate's class overrides :meth:`on_model_update` (what the data given to it is matters)."""
+        return type(self).on_model_update is not ReplanGate.on_model_update
+
+    @classmethod
+    def label(cls, name: str, params: dict) -> str:
+        """The row label of the spec ``name:params`` in tables and figures.
+
+        The default is the spec itself, ``name`` then ``,key=value`` per
+        parameter; the paper's gates override it with the paper's labels
+        (``NSKIP3``, ``FSA0.50``, ``FUT01β4``...). See
+        :func:`~torchrl_aui.gates.gate_label`.
+        """
+        return name + "".join(f",{k}={v}" for k, v in params.items())
 
     def threshold_from_score(self, score: float) -> float:
         """The threshold value under which a row of this ``score`` sits exactly at the boundary.
@@ -352,6 +395,12 @@ class ReplanGate(TensorDictModuleBase):
 def gather_steps(x: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
     """Rows of ``x [N, H, D]`` at plan indices ``index [N, L]``: ``[N, L, D]``."""
     return x.gather(1, index.unsqueeze(-1).expand(*index.shape, x.shape[-1]))
+
+
+def level_label(name: str, params: dict, level: str = "c") -> str:
+    """``NAME`` and the ``level`` parameter with two decimals, then any other parameter: ``FSA0.50,rule=gaussian``."""
+    extra = "".join(f",{k}={v}" for k, v in params.items() if k != level)
+    return f"{name.upper()}{float(params.get(level, 0)):.2f}{extra}"
 
 
 def check_nonnegative(name: str, value: float, owner: str) -> float:

@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import torch
 
-from .base import ReplanGate, check_nonnegative
+from .base import ReplanGate, check_nonnegative, level_label
 
 __all__ = ["CB"]
 
@@ -38,6 +38,11 @@ class CB(ReplanGate):
 
     required = ("observation", "obs_loc", "obs_scale")
     threshold_name = "c"
+    initial_threshold = 0.5
+
+    @classmethod
+    def label(cls, name, params):
+        return level_label(name, params)
 
     def __init__(self, c: float):
         super().__init__()

@@ -4,7 +4,7 @@ from __future__ import annotations
 import torch
 from tensordict import TensorDictBase
 
-from .base import ReplanGate, check_nonnegative
+from .base import ReplanGate, check_nonnegative, level_label
 
 __all__ = ["FSA"]
 
@@ -62,6 +62,11 @@ class FSA(ReplanGate):
 
     required = ("observation", "obs_loc")
     threshold_name = "c"
+    initial_threshold = 0.5
+
+    @classmethod
+    def label(cls, name, params):
+        return level_label(name, params)
 
     def __init__(self, c: float, rule: str = "percentile", *, window: int | None = None):
         super().__init__()
@@ -103,6 +108,10 @@ class FSA(ReplanGate):
         at ``obs`` executing ``action`` would have made.
         """
         return self.calibrate(step0_model_errors(model, obs, action, next_obs))
+
+    def on_model_update(self, model, data: TensorDictBase) -> None:
+        """Recomputes ``E`` as the step-0 errors of the transitions ``data`` under the refitted ``model``."""
+        self.calibrate_from_model(model, data["observation"], data["action"], data["next", "observation"])
 
     def calibrate_from_rollout(self, td: TensorDictBase) -> "FSA":
         """Calibrates from a rollout of a gated planner; see :meth:`step0_errors`."""

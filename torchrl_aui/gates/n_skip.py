@@ -31,6 +31,12 @@ class NSkip(ReplanGate):
     """
 
     threshold_name = "n"
+    initial_threshold = 1
+
+    @classmethod
+    def label(cls, name, params):
+        n = params.get("n", 0)
+        return "Baseline" if n == 0 else f"NSKIP{n}"
 
     def __init__(self, n: int):
         if isinstance(n, bool) or not isinstance(n, numbers.Integral) or n < 0:

@@ -109,6 +109,11 @@ class ProjectionGate(ReplanGate):
     """
 
     threshold_name = "beta"
+
+    @classmethod
+    def label(cls, name, params):
+        extra = "".join(f",{k}={v}" for k, v in params.items() if k not in ("beta", "lookahead"))
+        return f"{name.upper()}{int(params.get('lookahead', 1)):02d}β{params.get('beta', 0):g}{extra}"
     strict = True
     needs_planner = True
 

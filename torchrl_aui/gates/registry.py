@@ -198,19 +198,15 @@ def describe_gate(gate: ReplanGate) -> str:
 
 
 def gate_label(spec: str | tuple[str, dict]) -> str:
-    """The paper's row label: ``NSKIP3``, ``FSA0.50``, ``CB0.50``, ``FUT01β4``, ``BICHO10β64``, ``Baseline``.
+    """The row label of a spec, as its gate class's :meth:`~torchrl_aui.gates.ReplanGate.label` gives it.
+
+    The paper's gates use the paper's labels: ``NSKIP3``, ``FSA0.50``,
+    ``CB0.50``, ``FUT01β4``, ``BICHO10β64``, ``Baseline``. An unregistered
+    name gets the base class's default.
 
     Examples:
         >>> gate_label("fut:beta=4,lookahead=1"), gate_label("nskip:n=0"), gate_label("fsa:c=0.5")
         ('FUT01β4', 'Baseline', 'FSA0.50')
     """
-    name, p = parse_gate_spec(spec) if isinstance(spec, str) else (spec[0].lower(), dict(spec[1]))
-    if name == "nskip":
-        return "Baseline" if p.get("n", 0) == 0 else f"NSKIP{p['n']}"
-    if name in ("fsa", "cb"):
-        extra = "".join(f",{k}={v}" for k, v in p.items() if k != "c")
-        return f"{name.upper()}{float(p.get('c', 0)):.2f}{extra}"
-    if name in ("fut", "bicho", "gap"):
-        extra = "".join(f",{k}={v}" for k, v in p.items() if k not in ("beta", "lookahead"))
-        return f"{name.upper()}{int(p.get('lookahead', 1)):02d}β{p.get('beta', 0):g}{extra}"
-    return name + "".join(f",{k}={v}" for k, v in p.items())
+    name, params = parse_gate_spec(spec) if isinstance(spec, str) else (spec[0].lower(), dict(spec[1]))
+    return GATES.get(name, ReplanGate).label(name, params)

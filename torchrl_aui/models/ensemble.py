@@ -16,7 +16,7 @@ from tensordict.utils import NestedKey
 from torch import nn
 from torch.nn import functional as F
 
-from ..tasks.base import add_delta, delta_target, identity
+from ..processing import add_delta, delta_target, identity
 
 __all__ = ["ProbabilisticEnsemble"]
 

@@ -16,6 +16,8 @@ from typing import Callable
 import torch
 from torchrl.envs import Compose, DoubleToFloat, EnvBase, StepCounter, TransformedEnv
 
+from ..processing import add_delta, delta_target, identity
+
 __all__ = [
     "PETS_DECAYS_3X500",
     "PETS_DECAYS_3X200",
@@ -109,21 +111,6 @@ class Preset:
     def replace(self, **changes) -> "Preset":
         """A copy with some fields changed (validated again)."""
         return dataclasses.replace(self, **changes)
-
-
-def delta_target(obs: torch.Tensor, next_obs: torch.Tensor) -> torch.Tensor:
-    """Default training target: the state delta."""
-    return next_obs - obs
-
-
-def add_delta(obs: torch.Tensor, pred: torch.Tensor) -> torch.Tensor:
-    """Default post-processing: next state = state + predicted delta."""
-    return obs + pred
-
-
-def identity(obs: torch.Tensor) -> torch.Tensor:
-    """Default pre-processing: the observation itself."""
-    return obs
 
 
 @dataclass

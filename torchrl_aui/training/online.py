@@ -26,7 +26,7 @@ from torchrl.trainers.trainers import DefaultOptimizationStepper
 from ..analysis import prediction_errors
 from ..factory import make_model, make_planner
 from ..gated import GatedPlanner
-from ..gates import FSA, ReplanGate, make_gate
+from ..gates import ReplanGate, make_gate
 from ..gates.registry import describe_gate
 from ..models.train import BootstrapBatches, EnsembleNLLLoss, evaluate, split_holdout
 from ..planners.cem import CEMPlanner
@@ -139,7 +139,7 @@ def train(
     out_dir: str | Path | None = None,
     resume: bool = False,
     gate: str | ReplanGate = "baseline",
-    fsa_window: int = 2000,
+    refit_window: int = 2000,
     logger: str | None = "csv",
     device: str | torch.device = "cpu",
     progress: bool = True,
@@ -159,8 +159,8 @@ def train(
     preset field (after ``preset_overrides``), the seed, the gate (by
     :func:`~torchrl_aui.gates.registry.describe_gate`: its class and
     hyper-parameters, whether given as a spec or an object), the device and,
-    with an FSA gate, ``fsa_window``. A resume that differs in any of them
-    would not repeat the run, so it raises one
+    with a gate that refits on model updates (FSA), ``refit_window``. A
+    resume that differs in any of them would not repeat the run, so it raises one
     :class:`~torchrl_aui.training.CheckpointError` listing every differing
     field with its checkpoint and its new value. ``episodes`` may differ
     (a resume with more episodes extends the run); ``out_dir``, ``logger``
@@ -177,9 +177,10 @@ def train(
             (``"baseline"`` = PETS, ``"bicho:beta=8,lookahead=10"``...) or a
             gate object. The acting policy is a
             :class:`~torchrl_aui.gated.GatedPlanner` of the CEM planner and it.
-        fsa_window: with an FSA gate, after every model fit its step-0 error
-            distribution is recomputed on the last ``fsa_window`` transitions
-            under the new model (a sliding window of the data so far).
+        refit_window: after every model fit the gate's
+            :meth:`~torchrl_aui.gates.ReplanGate.on_model_update` gets the
+            last ``refit_window`` transitions (FSA recomputes its step-0
+            error distribution on them): a sliding window of the data so far.
         logger: a TorchRL logger kind (``"csv"``, ``"tensorboard"``,
             ``"wandb"``, ``"mlflow"``) or ``None``.
         device: device of model and planning.
@@ -211,7 +212,7 @@ def train(
     planner = make_planner(task, model, preset)
     gate = make_gate(gate) if isinstance(gate, str) else gate
     policy = GatedPlanner(planner, gate)
-    run = _run_fields(task, preset, seed, gate, device, fsa_window)
+    run = _run_fields(task, preset, seed, gate, device, refit_window)
     optimizer = torch.optim.Adam(model.parameters(), lr=preset.lr)
     buffer = ReplayBuffer(storage=LazyTensorStorage(preset.task_horizon * (episodes + 1)), batch_size=preset.batch_size)
     rows: list[dict] = []
@@ -292,9 +293,7 @@ def train(
 
     def on_post_steps():
         fit.evaluate()
-        if isinstance(gate, FSA):
-            recent = buffer[max(len(buffer) - fsa_window, 0): len(buffer)]
-            gate.calibrate_from_model(model, recent["observation"], recent["action"], recent["next", "observation"])
+        gate.on_model_update(model, buffer[max(len(buffer) - refit_window, 0): len(buffer)])
         t_log = time.perf_counter()
         c = _episode_counters(policy, planner)
         diff = {k: c[k] - last[k] for k in c}
@@ -363,11 +362,11 @@ def train(
     return RunResult(rows, model, planner, policy, out_dir)
 
 
-def _run_fields(task: Task, preset: Preset, seed: int, gate: ReplanGate, device, fsa_window: int) -> dict:
-    """What defines a run, as plain data: task, seed, gate, device, ``fsa_window`` (FSA) and ``preset.<field>``."""
+def _run_fields(task: Task, preset: Preset, seed: int, gate: ReplanGate, device, refit_window: int) -> dict:
+    """What defines a run, as plain data: task, seed, gate, device, ``refit_window`` (a refitting gate) and ``preset.<field>``."""
     run = {"task": task.name, "seed": seed, "gate": describe_gate(gate), "device": str(torch.device(device))}
-    if isinstance(gate, FSA):
-        run["fsa_window"] = fsa_window
+    if gate.refits_on_model_update:
+        run["refit_window"] = refit_window
     run.update(_preset_fields(dataclasses.asdict(preset)))
     return run
 
@@ -384,6 +383,9 @@ def _check_same_run(path: Path, ckpt: dict, run: dict) -> None:
     task, seed and preset checked.
     """
     stored = ckpt.get("run")
+    if stored is not None and "fsa_window" in stored:  # written before the gate lifecycle was on the base class
+        stored = {**stored, "refit_window": stored["fsa_window"]}
+        del stored["fsa_window"]
     if stored is None:
         stored = {"task": ckpt.get("task"), "seed": ckpt.get("seed")}
         stored.update(_preset_fields(ckpt.get("preset", {})))
