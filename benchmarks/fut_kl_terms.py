@@ -14,28 +14,26 @@ mean), summed over state dimensions (look-ahead 1).
 from __future__ import annotations
 
 import argparse
-import sys
 from collections import defaultdict
-from pathlib import Path
 
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "examples"))
-from exp1 import parse_planner  # noqa: E402
-
-from torchrl_aui.factory import make_planner  # noqa: E402
-from torchrl_aui.gated import GatedPlanner  # noqa: E402
-from torchrl_aui.gates import FUT  # noqa: E402
-from torchrl_aui.gates.fut import SCALES  # noqa: E402
-from torchrl_aui.tasks import make_env  # noqa: E402
-from torchrl_aui.training import load_pretrained  # noqa: E402
+from torchrl_aui.experiments import parse_planner
+from torchrl_aui.factory import make_planner
+from torchrl_aui.gated import GatedPlanner
+from torchrl_aui.gates import FUT
+from torchrl_aui.gates.fut import SCALES
+from torchrl_aui.tasks import make_env
+from torchrl_aui.training import load_pretrained
 
 
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--checkpoint", required=True)
     p.add_argument("--seeds", type=int, default=3)
-    p.add_argument("--planner", default=None, help="planner overrides, as for examples/exp1.py")
+    p.add_argument("--planner", default=None,
+                   help="planner sizes replacing the checkpoint preset's, e.g. population=200,elites=20 "
+                        "(the keys of examples/exp1.py's --set)")
     p.add_argument("--scale", default="mixture", choices=SCALES,
                    help="FUT's plan variance: mixture (whose KL grows with age) or model")
     args = p.parse_args(argv)

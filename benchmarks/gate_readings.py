@@ -27,22 +27,19 @@ from __future__ import annotations
 import argparse
 import csv
 import math
-import sys
 from collections import defaultdict
 from pathlib import Path
 
 import numpy as np
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "examples"))
-from exp1 import parse_planner  # noqa: E402
-
-from torchrl_aui import keys as K  # noqa: E402
-from torchrl_aui.factory import make_planner  # noqa: E402
-from torchrl_aui.gated import GatedPlanner  # noqa: E402
-from torchrl_aui.gates import GATES, ReplanGate, make_gate, parse_gate_spec  # noqa: E402
-from torchrl_aui.tasks import make_env  # noqa: E402
-from torchrl_aui.training import load_pretrained  # noqa: E402
+from torchrl_aui import keys as K
+from torchrl_aui.experiments import parse_planner
+from torchrl_aui.factory import make_planner
+from torchrl_aui.gated import GatedPlanner
+from torchrl_aui.gates import GATES, ReplanGate, make_gate, parse_gate_spec
+from torchrl_aui.tasks import make_env
+from torchrl_aui.training import load_pretrained
 
 TARGETS = (0.4, 0.3, 0.2, 0.15, 0.1)
 

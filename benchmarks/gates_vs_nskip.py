@@ -11,9 +11,10 @@
 Three phases, each resumable (finished work is appended to a jsonl file in
 ``--out`` and skipped when the command is run again):
 
-1. **Calibration.** FSA's error distribution, when an FSA gate is asked for,
-   is the model's step-0 error on its pre-training data (as in
-   ``examples/exp1.py``; ``fsa_calibration.pt``). For every gate family (a
+1. **Calibration.** Every gate first learns from the model and its
+   pre-training data, as in Experiment I
+   (:func:`torchrl_aui.experiments.pretrained_gate`: FSA takes its step-0
+   error distribution from it). For every gate family (a
    spec without its threshold) and target rate, :func:`~torchrl_aui.experiments.calibrate_threshold` picks the
    threshold on ``--calibration-episodes`` episodes per iteration drawn from
    seed ``--calibration-seed``; no reward is looked at
@@ -26,7 +27,8 @@ Three phases, each resumable (finished work is appended to a jsonl file in
 2. **Episodes.** PETS, N-Skip for every ``--nskip`` n, each calibrated gate
    and each ``--fixed`` spec (a gate with its threshold set, e.g. the paper's
    rows at the paper's β) run on the same ``--seeds`` episodes (env seeds
-   10000 + k, as ``examples/exp1.py``; ``episodes.jsonl``).
+   10000 + k, :func:`torchrl_aui.experiments.run_episode` of Experiment I;
+   ``episodes.jsonl``).
 3. **Report.** Every gate row is compared with N-Skip at its own mean
    replanning rate, interpolated between the two N-Skip settings around it,
    paired by seed, with Student's t interval on the mean difference
@@ -40,23 +42,19 @@ import csv
 import json
 import math
 import multiprocessing as mp
-import sys
 from collections import defaultdict
 from pathlib import Path
 
 import torch
 from tqdm import tqdm
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "examples"))
-from exp1 import _load, calibrate_fsa, load_fsa_errors, parse_planner, run_episode  # noqa: E402
-from paper_tables import PAPER  # noqa: E402
-
-from torchrl_aui.analysis import paired_vs_nskip  # noqa: E402
-from torchrl_aui.factory import make_planner  # noqa: E402
-from torchrl_aui.experiments import calibrate_threshold  # noqa: E402
-from torchrl_aui.gates import GATES, gate_label, make_gate, parse_gate_spec, pooled_threshold  # noqa: E402
-from torchrl_aui.io import append_jsonl, read_json, read_jsonl  # noqa: E402
-from torchrl_aui.tasks import make_env  # noqa: E402
+from torchrl_aui.analysis import paired_vs_nskip
+from torchrl_aui.experiments import (PAPER, calibrate_threshold, parse_planner, pretrained, pretrained_gate,
+                                     run_episode)
+from torchrl_aui.factory import make_planner
+from torchrl_aui.gates import GATES, gate_label, make_gate, parse_gate_spec, pooled_threshold
+from torchrl_aui.io import append_jsonl, read_json, read_jsonl
+from torchrl_aui.tasks import make_env
 
 COLUMNS = ("method", "target_rate", "seeds", "replan_rate", "reward_mean", "reward_std", "nskip_reward_mean",
            "diff_mean", "diff_ci_low", "diff_ci_high", "threshold", "nskip_rates", "label",
@@ -82,21 +80,19 @@ def with_threshold(family: str, value) -> str:
 
 
 def calibrate(checkpoint: str, family: str, target: float, planner_cfg: dict, episodes: int, iterations: int,
-              seed: int, initial: float, tol: float = 0.02, fsa_errors: str | None = None) -> dict:
+              seed: int, initial: float, tol: float = 0.02) -> dict:
     """One (family, target) calibration; returns its record."""
     torch.set_num_threads(1)
-    w = _load(checkpoint)
-    preset = w["preset"].replace(**planner_cfg)
-    planner = make_planner(w["task"], w["model"], preset)
+    w = pretrained(checkpoint)
+    preset = w.preset.replace(**planner_cfg)
+    planner = make_planner(w.task, w.model, preset)
     name, params = parse_gate_spec(family)
     thr = GATES[name].threshold_name
-    errors = load_fsa_errors(fsa_errors) if name == "fsa" else None
 
     def factory(value):
-        gate = make_gate((name, {**params, thr: value}))
-        return gate.calibrate(errors) if errors is not None else gate
+        return pretrained_gate((name, {**params, thr: value}), checkpoint)
 
-    res = calibrate_threshold(make_env(w["task"]), planner, factory,
+    res = calibrate_threshold(make_env(w.task), planner, factory,
                               target, initial=initial, steps=preset.task_horizon, episodes=episodes,
                               iterations=iterations, tol=tol, seed=seed)
     value = float(f"{res.threshold:.4g}")
@@ -104,7 +100,7 @@ def calibrate(checkpoint: str, family: str, target: float, planner_cfg: dict, ep
             "episodes": episodes, "initial": initial, "history": res.history, "spec": with_threshold(family, value)}
 
 
-def grid_calibrations(args, planner_cfg: dict, out: Path, fsa_path: str, done: set) -> list[dict]:
+def grid_calibrations(args, planner_cfg: dict, out: Path, done: set) -> list[dict]:
     """``--grid``: the rate at every grid threshold, then each target's threshold by :func:`pooled_threshold`.
 
     Every grid value is run once on the calibration episodes (``grid.jsonl``,
@@ -115,7 +111,7 @@ def grid_calibrations(args, planner_cfg: dict, out: Path, fsa_path: str, done: s
     measured = read_jsonl(grid_log, what="grid log")
     have = {(g["family"], g["initial"]) for g in measured}
     todo = [(args.checkpoint, fam, 0.5, planner_cfg, args.calibration_episodes, 1, args.calibration_seed, value,
-             args.tolerance, fsa_path) for fam in args.gates for value in args.grid if (fam, value) not in have]
+             args.tolerance) for fam in args.gates for value in args.grid if (fam, value) not in have]
     for rec in tqdm(_pool_map(_calibrate_star, todo, args.workers), total=len(todo), desc="grid"):
         measured.append(rec)
         append_jsonl(grid_log, rec)
@@ -136,10 +132,6 @@ def grid_calibrations(args, planner_cfg: dict, out: Path, fsa_path: str, done: s
 
 def _calibrate_star(args):
     return calibrate(*args)
-
-
-def _episode_star(args):
-    return run_episode(*args)
 
 
 def _pool_map(fn, tasks, workers):
@@ -305,10 +297,6 @@ def main(argv=None):
     if cfg_path.exists() and read_json(cfg_path, what="sweep config") != config:
         raise SystemExit(f"{out} holds results of {cfg_path.read_text()}; use another --out for {config}")
     cfg_path.write_text(json.dumps(config))
-
-    fsa_path = out / "fsa_calibration.pt"
-    if any(parse_gate_spec(s)[0] == "fsa" for s in [*args.gates, *args.fixed]) and not fsa_path.exists():
-        calibrate_fsa(args.checkpoint, out)  # FSA's step-0 errors: the model on its pre-training data
     cal_log = out / "calibration.jsonl"
     calibrations = read_jsonl(cal_log, what="calibration log")
     done = {(c["family"], c["target"]) for c in calibrations}
@@ -319,9 +307,9 @@ def main(argv=None):
                 if key.startswith("beta_") and value not in ("", "nan"):
                     guesses[row["reading"], float(key[5:])] = float(value)
     if args.grid:
-        calibrations += grid_calibrations(args, planner_cfg, out, str(fsa_path), done)
+        calibrations += grid_calibrations(args, planner_cfg, out, done)
     todo = [(args.checkpoint, fam, t, planner_cfg, args.calibration_episodes, args.calibration_iterations,
-             args.calibration_seed, guesses.get((fam, t), args.initial), args.tolerance, str(fsa_path))
+             args.calibration_seed, guesses.get((fam, t), args.initial), args.tolerance)
             for fam in args.gates for t in args.targets if (fam, t) not in done and not args.grid]
     for rec in tqdm(_pool_map(_calibrate_star, todo, args.workers), total=len(todo), desc="calibration"):
         calibrations.append(rec)
@@ -335,16 +323,16 @@ def main(argv=None):
     episodes = read_jsonl(ep_log, what="episode log")
     have = {(e["spec"], e["seed"]) for e in episodes}
     seeds = range(args.first_seed, args.first_seed + args.seeds)
-    todo = [(args.checkpoint, s, seed, str(fsa_path), planner_cfg) for s in specs for seed in seeds
-            if (s, seed) not in have]
-    bar = tqdm(_pool_map(_episode_star, todo, args.workers), total=len(todo), desc="episodes")
+    todo = [{"checkpoint": args.checkpoint, "spec": s, "seed": seed, "planner": planner_cfg} for s in specs
+            for seed in seeds if (s, seed) not in have]
+    bar = tqdm(_pool_map(run_episode, todo, args.workers), total=len(todo), desc="episodes")
     for rec in bar:
         episodes.append(rec)
         append_jsonl(ep_log, rec)
         bar.set_postfix_str(f"{rec['label']} seed {rec['seed']}: {rec['reward']:.1f}, {rec['replans']} replans")
     chosen = [c for c in calibrations if c["family"] in args.gates and c["target"] in args.targets]
     report(out, chosen, [e for e in episodes if e["spec"] in specs and e["seed"] in seeds], args.fixed,
-           nskip_specs, _load(args.checkpoint)["task"].name, args.phase_split)
+           nskip_specs, pretrained(args.checkpoint).task.name, args.phase_split)
     if args.csv:
         Path(args.csv).write_text((out / "table.csv").read_text())
     print((out / "table.md").read_text())

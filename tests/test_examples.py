@@ -16,7 +16,7 @@ def load_example(name):
 
 def test_exp1_sweep_tables_and_resume(checkpoint, tmp_path):
     exp1 = load_example("exp1")
-    args = ["--checkpoint", checkpoint, "--seeds", "2", "--out", str(tmp_path),
+    args = ["--checkpoint", checkpoint, "--seeds", "0", "1", "--out", str(tmp_path),
             "--gates", "baseline", "nskip:n=2", "fut:beta=1,lookahead=2", "fsa:c=0.9"]
     exp1.main(args)
     records = [json.loads(line) for line in (tmp_path / "episodes.jsonl").read_text().splitlines()]
@@ -31,24 +31,22 @@ def test_exp1_sweep_tables_and_resume(checkpoint, tmp_path):
     assert (tmp_path / "reward_vs_replanning.png").stat().st_size > 0
     assert (tmp_path / "trajectory_quality.png").stat().st_size > 0
     assert (tmp_path / "gate_scores.png").stat().st_size > 0
-    assert exp1._ages("1001010") == [0, 1, 2, 3, 1, 2, 1]
     fut = next(r for r in records if r["label"] == "FUT02β1")
     assert all(c == "1" for c, s in zip(fut["replanned"], fut["score"]) if s is None)  # no score: forced replan
     assert sum(s is not None for s in fut["score"]) >= 15
 
     exp1.main(args)  # everything is done: nothing is rerun
     assert len((tmp_path / "episodes.jsonl").read_text().splitlines()) == 8
-    with pytest.raises(SystemExit, match="another planner config"):
-        exp1.main([*args, "--planner", "population=12,elites=3"])
-    with pytest.raises(ValueError, match="unknown field"):
-        exp1.main([*args, "--planner", "hidden=3"])
-    with pytest.raises(SystemExit, match="no default sweep"):
+    with pytest.raises(ValueError, match="another planner config"):
+        exp1.main([*args, "--set", "population=12", "elites=3"])
+    with pytest.raises(ValueError, match="unknown planner field"):
+        exp1.main([*args, "--set", "hidden=3"])
+    with pytest.raises(ValueError, match="no default sweep"):
         exp1.main(["--checkpoint", checkpoint, "--out", str(tmp_path / "default")])
 
 
 def test_paper_tables_use_our_labels():
-    from paper_tables import PAPER, SWEEPS
-
+    from torchrl_aui.experiments import PAPER, SWEEPS
     from torchrl_aui.gates.registry import gate_label, make_gate
 
     for task, sweep in SWEEPS.items():
@@ -109,7 +107,7 @@ def test_gates_vs_nskip_calibrates_pairs_and_resumes(checkpoint, tmp_path):
     assert rows[0]["wins"] == "0/2" and rows[0]["early_rate"] == rows[0]["late_rate"] == "1.0"
     episodes = [json.loads(line) for line in (tmp_path / "episodes.jsonl").read_text().splitlines()]
     assert len(episodes) == 2 * 7 and {e["seed"] for e in episodes} == {0, 1}
-    assert (tmp_path / "fsa_calibration.pt").exists()
+    assert not (tmp_path / "fsa_calibration.pt").exists()  # FSA learns from the model through its lifecycle
     gap = [e for e in episodes if e["spec"].startswith("gap")]
     rate = sum(e["replans"] / e["steps"] for e in gap) / 2
     assert float(rows[2]["replan_rate"]) == pytest.approx(rate)

@@ -4,6 +4,11 @@ See :mod:`torchrl_aui.experiments.calibration` and :mod:`torchrl_aui.experiments
 """
 from .calibration import CalibrationResult, calibrate_threshold
 from .sweep import BACKENDS, KEY_FIELD, JobError, SweepRunner, example_job, job_key, run_sweep
+from .exp1 import (EPISODE_KEY, PLANNER_FIELDS, TABLE_COLUMNS, Exp1Result, Pretrained, check_planner, episode_jobs,
+                   gate_family, parse_planner, plan_ages, plot_gate_scores, plot_reward_vs_replanning,
+                   plot_trajectory_quality, pretrained, pretrained_gate, run_episode, run_exp1, table_rows,
+                   write_figures, write_table)
+from .paper import PAPER, PAPER_COLUMNS, SWEEPS
 
 __all__ = [
     "CalibrationResult",
@@ -15,4 +20,27 @@ __all__ = [
     "example_job",
     "job_key",
     "run_sweep",
+    "EPISODE_KEY",
+    "PLANNER_FIELDS",
+    "TABLE_COLUMNS",
+    "Exp1Result",
+    "Pretrained",
+    "check_planner",
+    "episode_jobs",
+    "gate_family",
+    "parse_planner",
+    "plan_ages",
+    "plot_gate_scores",
+    "plot_reward_vs_replanning",
+    "plot_trajectory_quality",
+    "pretrained",
+    "pretrained_gate",
+    "run_episode",
+    "run_exp1",
+    "table_rows",
+    "write_figures",
+    "write_table",
+    "PAPER",
+    "PAPER_COLUMNS",
+    "SWEEPS",
 ]

@@ -1,11 +1,28 @@
-"""The paper's Experiment I rows (appendix tables CP, RE, PU, HC; PETS at full size, 10 runs).
+"""The paper's reference numbers for Experiment I, and the gate sweeps that reproduce them.
 
-Each row is ``(Rw, RwSTD, Rc, RcPer, i mean)``, keyed by our :func:`gate_label`
-spelling of the paper's method name. Only rows whose settings the sweeps below
-can run are kept.
+:data:`PAPER` holds the paper's Experiment I rows (appendix tables CP, RE, PU,
+HC; PETS at full size, 10 runs) by task name. Each row is
+``(Rw, RwSTD, Rc, RcPer, i mean)`` (the columns :data:`PAPER_COLUMNS` name),
+keyed by our :func:`~torchrl_aui.gates.gate_label` spelling of the paper's
+method name. Only rows whose settings the sweeps below can run are kept.
+
+:data:`SWEEPS` is, by task name, the list of gate specs that
+:func:`~torchrl_aui.experiments.run_exp1` runs when it is given no gates.
+
+Examples:
+    >>> from torchrl_aui.gates import gate_label
+    >>> PAPER["pets_cartpole"]["FUT01β4"]
+    (175.47, 4.03, 40.0, 0.2, 3.94)
+    >>> dict(zip(PAPER_COLUMNS, PAPER["pets_cartpole"]["NSKIP3"]))["paper RcPer"]
+    0.25
+    >>> [gate_label(s) for s in SWEEPS["pets_halfcheetah"][:3]]
+    ['Baseline', 'NSKIP1', 'NSKIP3']
 """
 
+__all__ = ["PAPER", "PAPER_COLUMNS", "SWEEPS"]
+
 PAPER_COLUMNS = ("paper Rw", "paper RwSTD", "paper Rc", "paper RcPer", "paper i")
+"""The table columns of a :data:`PAPER` row, in its order."""
 
 PAPER_CP = {
     "Baseline": (178.83, 0.41, 200.00, 1.00, 0.00), "NSKIP1": (178.20, 0.84, 100.00, 0.50, 0.99),

@@ -1,0 +1,581 @@
+"""Experiment I as one call: episodes of gated planners on a pre-trained model, the appendix table, the figures.
+
+:func:`run_exp1` loads a checkpoint written by the online trainer (model and
+replay buffer) and runs one episode per (gate spec, seed) with a
+:class:`~torchrl_aui.gated.GatedPlanner`, through a
+:class:`~torchrl_aui.experiments.SweepRunner` (in this process by default,
+or on worker processes or a Ray cluster). It writes to ``out``:
+
+* ``episodes.jsonl``: one record per episode (:func:`run_episode`);
+* ``table.csv`` and ``table.md``: the paper's appendix columns per spec
+  (:func:`table_rows`, :func:`write_table`), next to the paper's numbers
+  (:data:`~torchrl_aui.experiments.paper.PAPER`);
+* ``reward_vs_replanning.png``, ``trajectory_quality.png`` and
+  ``gate_scores.png`` (:func:`write_figures`).
+
+An episode of seed ``k`` runs on env seed ``10000 + k`` with torch seeded by
+``k``. Before it, its gate learns from the pre-trained model through the
+gate lifecycle: ``gate.on_model_update(model, data)``, where ``data`` is the
+checkpoint's replay buffer without its first episode (random actions, not
+what the planner sees); FSA takes its step-0 error sample from it, the other
+gates of the paper ignore it (:func:`pretrained_gate`).
+
+Resuming: finished episodes are appended to ``episodes.jsonl`` under their
+``(spec, seed)`` key, so rerunning the same call runs only the missing ones,
+even after a kill in the middle of a line. Logs written by the earlier
+``examples/exp1.py`` (records without ``"job_key"``) resume too: their
+records count as finished by their spec and seed and stay as they are. A log
+holding episodes of another planner config is refused. The table and figures
+are made from the episodes of the requested specs and seeds only.
+
+Example (``planner`` overrides the checkpoint preset's planner sizes)::
+
+    from torchrl_aui.experiments import SweepRunner, run_exp1
+
+    result = run_exp1("runs/learning_cartpole/seed0/checkpoint.pt",
+                      ["baseline", "nskip:n=3", "fut:beta=4,lookahead=1"], seeds=range(10),
+                      out="runs/exp1_cartpole", planner={"population": 200, "particles": 10},
+                      runner=SweepRunner(workers=2))
+    result.rows[0]["Method"], result.rows[0]["Rw"]
+"""
+from __future__ import annotations
+
+import csv
+import json
+import math
+import os
+import time
+import warnings
+from collections import defaultdict
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Iterable, Mapping, Sequence
+
+import torch
+from tensordict import TensorDictBase
+from tqdm.auto import tqdm
+
+from .. import keys as K
+from ..analysis import EXP1_COLUMNS, exp1_row, prediction_errors, skip_runs
+from ..factory import make_planner
+from ..gated import GatedPlanner
+from ..gates import GATES, ReplanGate, gate_label, make_gate, parse_gate_spec
+from ..io import read_jsonl
+from ..tasks import Preset, Task, make_env
+from ..training import load_pretrained
+from .paper import PAPER, PAPER_COLUMNS, SWEEPS
+from .sweep import KEY_FIELD, SweepRunner, job_key
+
+__all__ = [
+    "EPISODE_KEY", "PLANNER_FIELDS", "TABLE_COLUMNS", "Exp1Result", "Pretrained", "check_planner",
+    "episode_jobs", "gate_family", "parse_planner", "plan_ages", "plot_gate_scores",
+    "plot_reward_vs_replanning", "plot_trajectory_quality", "pretrained", "pretrained_gate", "run_episode",
+    "run_exp1", "table_rows", "write_figures", "write_table",
+]
+
+PLANNER_FIELDS = ("plan_horizon", "population", "elites", "iterations", "alpha", "particles")
+"""The preset fields that ``planner`` overrides may change."""
+
+EPISODE_KEY = ("spec", "seed")
+"""The job fields that identify an episode in ``episodes.jsonl``."""
+
+TABLE_COLUMNS = ("Method", "seeds", *EXP1_COLUMNS, *PAPER_COLUMNS)
+"""The columns of ``table.csv`` and ``table.md``."""
+
+ENV_SEED_OFFSET = 10_000
+
+
+def check_planner(planner: Mapping[str, Any] | None) -> dict:
+    """``planner`` as a dict of planner-size overrides, its fields checked against :data:`PLANNER_FIELDS`.
+
+    Raises:
+        ValueError: a field that is not a planner size.
+        TypeError: a value that is not a number.
+
+    Examples:
+        >>> check_planner({"population": 400, "alpha": 0.1})
+        {'population': 400, 'alpha': 0.1}
+        >>> check_planner({"hidden": 3})  # doctest: +ELLIPSIS
+        Traceback (most recent call last):
+        ...
+        ValueError: unknown planner field(s) ['hidden']; known: plan_horizon, population, elites, ...
+    """
+    planner = dict(planner or {})
+    unknown = sorted(set(planner) - set(PLANNER_FIELDS))
+    if unknown:
+        raise ValueError(f"unknown planner field(s) {unknown}; known: {', '.join(PLANNER_FIELDS)}")
+    for key, value in planner.items():
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise TypeError(f"planner field {key!r} must be a number, got {value!r}")
+    return planner
+
+
+def parse_planner(settings: str | Sequence[str] | None) -> dict:
+    """Planner overrides from ``key=value`` texts, one per item or comma-separated.
+
+    Raises:
+        ValueError: an item that is not ``key=value``, a key given twice,
+            a value that is not a number, or a field that is not a planner
+            size (:func:`check_planner`).
+
+    Examples:
+        >>> parse_planner(["population=400", "alpha=0.1"])
+        {'population': 400, 'alpha': 0.1}
+        >>> parse_planner("population=200,elites=20") == parse_planner(["population=200", "elites=20"])
+        True
+        >>> parse_planner(None)
+        {}
+    """
+    if not settings:
+        return {}
+    items = [settings] if isinstance(settings, str) else list(settings)
+    out: dict[str, int | float] = {}
+    for item in (part.strip() for text in items for part in text.split(",")):
+        if not item:
+            continue
+        key, eq, text = (s.strip() for s in item.partition("="))
+        if not eq or not key:
+            raise ValueError(f"planner setting {item!r}: expected key=value, e.g. population=400")
+        if key in out:
+            raise ValueError(f"planner setting {key!r} is given twice")
+        out[key] = _number(key, text)
+    return check_planner(out)
+
+
+def _number(key: str, text: str) -> int | float:
+    for cast in (int, float):
+        try:
+            return cast(text)
+        except ValueError:
+            pass
+    raise ValueError(f"planner setting {key}={text!r}: the value must be a number")
+
+
+@dataclass(frozen=True)
+class Pretrained:
+    """A checkpoint's task, preset, model (eval mode) and replay buffer.
+
+    As :func:`~torchrl_aui.training.load_pretrained` reads them.
+    """
+
+    task: Task
+    preset: Preset
+    model: Any
+    buffer: TensorDictBase
+
+    @property
+    def planned(self) -> TensorDictBase:
+        """The transitions the planner collected: the buffer without its first (random) episode."""
+        return self.buffer[self.preset.task_horizon:]
+
+
+_LOADED: dict[str, Pretrained] = {}
+
+
+def pretrained(checkpoint: str | os.PathLike) -> Pretrained:
+    """The checkpoint's :class:`Pretrained`, loaded once per process (the last checkpoint asked for is kept)."""
+    path = os.fspath(checkpoint)
+    if path not in _LOADED:
+        _LOADED.clear()
+        _LOADED[path] = Pretrained(*load_pretrained(path))
+    return _LOADED[path]
+
+
+def pretrained_gate(spec: str | tuple[str, dict], checkpoint: str | os.PathLike) -> ReplanGate:
+    """``make_gate(spec)`` after it learnt from the checkpoint's model.
+
+    That is ``gate.on_model_update(model, data)`` with ``data``
+    :attr:`Pretrained.planned`, the planner-collected part of the model's
+    training data (FSA's step-0 errors; a no-op for a gate that does not
+    learn from the model).
+    """
+    loaded = pretrained(checkpoint)
+    gate = make_gate(spec)
+    gate.on_model_update(loaded.model, loaded.planned)
+    return gate
+
+
+def run_episode(job: Mapping[str, Any]) -> dict:
+    """One Experiment I episode, the job function of :func:`run_exp1`'s sweep.
+
+    Args:
+        job: ``{"checkpoint": path, "spec": gate spec, "seed": int}`` and
+            optionally ``"planner"``, planner-size overrides
+            (:func:`check_planner`).
+
+    Returns:
+        The episode's record: ``spec``, ``label``, ``seed``, ``planner``,
+        ``reward``, ``steps``, ``replans``, ``i`` (mean steps executed
+        without replanning), ``wall``, the planner's and gate's times and
+        model rows, ``replanned`` (``"0"``/``"1"`` per step), ``score`` (the
+        gate's, ``None`` where it was not consulted), ``rewards`` (per step),
+        and the prediction error by plan step (``err_sum``, ``err_cnt``,
+        ``err_min``).
+
+    Raises:
+        KeyError: the job lacks ``checkpoint``, ``spec`` or ``seed``.
+    """
+    missing = [name for name in ("checkpoint", "spec", "seed") if name not in job]
+    if missing:
+        raise KeyError(f"an Experiment I job needs {missing}; got {sorted(job)}")
+    torch.set_num_threads(1)
+    planner_cfg = check_planner(job.get("planner"))
+    loaded = pretrained(job["checkpoint"])
+    preset = loaded.preset.replace(**planner_cfg)
+    planner = make_planner(loaded.task, loaded.model, preset)
+    policy = GatedPlanner(planner, pretrained_gate(job["spec"], job["checkpoint"]))
+    env = policy.prepare_env(make_env(loaded.task))
+    env.set_seed(ENV_SEED_OFFSET + job["seed"])
+    torch.manual_seed(job["seed"])
+    start = time.perf_counter()
+    td = env.rollout(preset.task_horizon, policy=policy, break_when_any_done=True)
+    wall = time.perf_counter() - start
+    head = {"spec": job["spec"], "label": gate_label(job["spec"]), "seed": job["seed"], "planner": planner_cfg}
+    return {**head, **_episode_fields(td, policy, preset.plan_horizon, wall)}
+
+
+def _episode_fields(td: TensorDictBase, policy: GatedPlanner, horizon: int, wall: float) -> dict:
+    replanned = td[K.GATE_REPLAN].reshape(-1).tolist()
+    scores = [float(f"{x:.4g}") if math.isfinite(x) else None for x in td[K.GATE_SCORE].reshape(-1).tolist()]
+    err, step = prediction_errors(td)
+    err_sum = torch.zeros(horizon).index_add_(0, step, err)
+    err_cnt = torch.zeros(horizon).index_add_(0, step, torch.ones_like(err))
+    err_min = torch.full((horizon,), float("inf")).scatter_reduce_(0, step, err, "amin")
+    runs = skip_runs(replanned)
+    counters = policy.counters
+    return {
+        "reward": float(td["next", "reward"].sum()), "steps": len(replanned), "replans": int(sum(replanned)),
+        "i": sum(runs) / len(runs), "wall": wall,
+        **{name: counters[name] for name in ("plan_time", "gate_time", "gate_model_rows", "plan_model_rows")},
+        "replanned": "".join("1" if x else "0" for x in replanned), "score": scores,
+        "rewards": [round(x, 4) for x in td["next", "reward"].reshape(-1).tolist()],
+        "err_sum": err_sum.tolist(), "err_cnt": err_cnt.tolist(),
+        "err_min": [x if x != float("inf") else None for x in err_min.tolist()],
+    }
+
+
+def episode_jobs(checkpoint: str | os.PathLike, gates: Sequence[str], seeds: Iterable[int],
+                 planner: Mapping[str, Any] | None = None) -> list[dict]:
+    """The jobs of a sweep: one per (spec, seed), specs outer, with the checkpoint's absolute path.
+
+    Examples:
+        >>> [(j["spec"], j["seed"]) for j in episode_jobs("m.pt", ["baseline", "nskip:n=3"], [0, 1])]
+        [('baseline', 0), ('baseline', 1), ('nskip:n=3', 0), ('nskip:n=3', 1)]
+    """
+    path, planner, seeds = os.path.abspath(checkpoint), check_planner(planner), list(seeds)
+    return [{"checkpoint": path, "spec": spec, "seed": seed, "planner": planner} for spec in gates for seed in seeds]
+
+
+def _check_sweep(gates: Sequence[str], seeds: Iterable[int]) -> list[int]:
+    """Fails early on a bad gate spec or seed; the seeds as a list."""
+    if isinstance(seeds, int):
+        raise TypeError(f"seeds is a list of episode seeds (e.g. range({seeds})), not a count: got {seeds!r}")
+    if isinstance(gates, str) or not gates:
+        raise ValueError(f"gates must be a non-empty list of gate specs, got {gates!r}")
+    twice = sorted({spec for spec in gates if list(gates).count(spec) > 1})
+    if twice:
+        raise ValueError(f"gate spec(s) {twice} are given twice")
+    for spec in gates:
+        make_gate(spec)
+    seeds = list(seeds)
+    if not seeds or len(set(seeds)) != len(seeds) or any(isinstance(s, bool) or not isinstance(s, int) for s in seeds):
+        raise ValueError(f"seeds must be distinct integers, at least one, got {seeds!r}")
+    return seeds
+
+
+def _canonical(planner: Mapping) -> str:
+    return json.dumps(dict(planner), sort_keys=True)
+
+
+def _unkeyed_records(log: Path, planner: dict) -> dict[str, dict]:
+    """The log's records written by the earlier script (no ``job_key``), by job key; refuses another planner config."""
+    records = read_jsonl(log, what="sweep log")
+    other = {_canonical(r.get("planner") or {}) for r in records if isinstance(r, dict)} - {_canonical(planner)}
+    if other:
+        raise ValueError(f"{log} holds episodes of another planner config ({', '.join(sorted(other))}) than "
+                         f"{_canonical(planner)}; write these episodes to another out folder")
+    unkeyed = {}
+    for record in records:
+        if isinstance(record, dict) and KEY_FIELD not in record and all(k in record for k in EPISODE_KEY):
+            key = job_key(record, EPISODE_KEY)
+            unkeyed.setdefault(key, {KEY_FIELD: key, **record})
+    return unkeyed
+
+
+def _report(job: dict, record: dict) -> None:
+    tqdm.write(f"{record['label']} seed {record['seed']}: reward {record['reward']:.1f}, "
+               f"{record['replans']} replans")
+
+
+def _run_jobs(jobs: list[dict], log: Path, planner: dict, runner: SweepRunner) -> list[dict]:
+    """The jobs' records in job order: those of the log, and the missing ones run by ``runner``."""
+    old = _unkeyed_records(log, planner)
+    todo = [job for job in jobs if job_key(job, EPISODE_KEY) not in old]
+    with warnings.catch_warnings():
+        if old:  # SweepRunner warns that it does not count them; here they do count
+            warnings.filterwarnings("ignore", message=f".*without a {KEY_FIELD!r} field")
+        new = runner.run(run_episode, todo, log, key=EPISODE_KEY, desc="exp1 episodes",
+                         on_result=_report if runner.progress else None)
+    done = {**old, **{record[KEY_FIELD]: record for record in new}}
+    return [done[job_key(job, EPISODE_KEY)] for job in jobs]
+
+
+@dataclass
+class Exp1Result:
+    """What :func:`run_exp1` produced.
+
+    Attributes:
+        records: one episode record per (spec, seed), specs outer
+            (:func:`run_episode`'s fields and ``"job_key"``).
+        rows: the table rows, one per spec (:func:`table_rows`).
+        paths: the files written: ``table.csv``, ``table.md``, then the figures.
+    """
+
+    records: list[dict]
+    rows: list[dict]
+    paths: list[Path] = field(default_factory=list)
+
+
+def run_exp1(checkpoint: str | os.PathLike, gates: Sequence[str] | None, seeds: Iterable[int], *,
+             out: str | os.PathLike, planner: Mapping[str, Any] | None = None, runner: SweepRunner | None = None,
+             paper: Mapping[str, Sequence[float]] | None = None, plots: bool = True) -> Exp1Result:
+    """Runs Experiment I: one episode per gate spec and seed on a pre-trained model; writes its table and figures.
+
+    Args:
+        checkpoint: a checkpoint of :func:`~torchrl_aui.training.train`.
+        gates: gate specs (``"nskip:n=3"``, ``"fsa:c=0.9"``,
+            ``"fut:beta=4,lookahead=1"``...); ``None``: the task's sweep in
+            :data:`~torchrl_aui.experiments.paper.SWEEPS`.
+        seeds: the episode seeds (env seed ``10000 + seed``).
+        out: the folder of ``episodes.jsonl``, the tables and the figures.
+        planner: planner sizes replacing the checkpoint preset's, fields of
+            :data:`PLANNER_FIELDS`.
+        runner: where the episodes run; default: in this process.
+        paper: the paper's rows by label for the table's ``paper`` columns;
+            default: the task's in :data:`~torchrl_aui.experiments.paper.PAPER`.
+        plots: write the figures.
+
+    Returns:
+        An :class:`Exp1Result`.
+
+    Raises:
+        ValueError: an unknown planner field, no gates and no default sweep
+            for the task, a gate spec or seed given twice, or a log in
+            ``out`` holding episodes of another planner config.
+        TypeError: ``seeds`` is a number (a count) rather than the seeds.
+        KeyError, TypeError, ValueError: a bad gate spec (:func:`~torchrl_aui.gates.make_gate`).
+        JobError: an episode failed; the finished ones are in the log.
+    """
+    planner = check_planner(planner)
+    runner = SweepRunner() if runner is None else runner
+    loaded = pretrained(checkpoint)
+    task = loaded.task.name
+    if gates is None:
+        if task not in SWEEPS:
+            raise ValueError(f"no default sweep for task {task!r} (there is one for {sorted(SWEEPS)}): pass gates")
+        gates = SWEEPS[task]
+    seeds = _check_sweep(gates, seeds)
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    records = _run_jobs(episode_jobs(checkpoint, gates, seeds, planner), out / "episodes.jsonl", planner, runner)
+    rows = table_rows(records, gates, PAPER.get(task, {}) if paper is None else paper)
+    paths = write_table(rows, out)
+    if plots:
+        sizes = ", ".join(f"{k} {v}" for k, v in planner.items()) or "preset planner"
+        paths += write_figures(records, rows, out, title=f"Experiment I, {task}\n({sizes})")
+    return Exp1Result(records, rows, paths)
+
+
+def table_rows(records: Iterable[Mapping], specs: Sequence[str],
+               paper: Mapping[str, Sequence[float]] | None = None) -> list[dict]:
+    """One row per spec that has episodes, in ``specs`` order.
+
+    A row holds ``Method`` (the spec's label), ``spec``, ``seeds``, the
+    columns of :func:`~torchrl_aui.analysis.exp1_row` over the spec's
+    episodes and the paper's row of that label (``None`` where it has none).
+
+    Examples:
+        >>> eps = [{"spec": "nskip:n=1", "reward": r, "replans": 5, "steps": 10, "i": 1.0} for r in (1.0, 3.0)]
+        >>> row, = table_rows(eps, ["baseline", "nskip:n=1"], {"NSKIP1": (2.5, 0.1, 5.0, 0.5, 1.0)})
+        >>> row["Method"], row["seeds"], row["Rw"], row["paper Rw"]
+        ('NSKIP1', 2, 2.0, 2.5)
+    """
+    by_spec = defaultdict(list)
+    for record in records:
+        by_spec[record["spec"]].append(record)
+    paper = paper or {}
+    rows = []
+    for spec in specs:
+        if by_spec.get(spec):
+            label = gate_label(spec)
+            reference = paper.get(label)
+            row = {"Method": label, "spec": spec, "seeds": len(by_spec[spec]), **exp1_row(by_spec[spec])}
+            row.update(dict(zip(PAPER_COLUMNS, reference)) if reference else dict.fromkeys(PAPER_COLUMNS))
+            rows.append(row)
+    return rows
+
+
+def write_table(rows: Sequence[Mapping], out: str | os.PathLike) -> list[Path]:
+    """Writes ``table.csv`` and ``table.md`` (the :data:`TABLE_COLUMNS` of ``rows``) to ``out``; their paths."""
+    out = Path(out)
+    csv_path, md_path = out / "table.csv", out / "table.md"
+    with open(csv_path, "w", newline="") as f:
+        writer = csv.writer(f, lineterminator="\n")
+        writer.writerow(TABLE_COLUMNS)
+        writer.writerows([row[c] for c in TABLE_COLUMNS] for row in rows)
+
+    def fmt(value):
+        return "–" if value is None else (f"{value:.2f}" if isinstance(value, float) else str(value))
+
+    lines = ["| " + " | ".join(TABLE_COLUMNS) + " |", "|" + "---|" * len(TABLE_COLUMNS)]
+    lines += ["| " + " | ".join(fmt(row[c]) for c in TABLE_COLUMNS) + " |" for row in rows]
+    md_path.write_text("\n".join(lines) + "\n")
+    return [csv_path, md_path]
+
+
+def gate_family(spec: str) -> str:
+    """The curve a spec belongs to: its gate and its parameters other than the gate's threshold.
+
+    The baseline belongs to N-Skip's family (``n=0``).
+
+    Examples:
+        >>> gate_family("fut:beta=4,lookahead=1"), gate_family("fsa:c=0.9")
+        ('fut:lookahead=1', 'fsa')
+        >>> gate_family("baseline") == gate_family("nskip:n=3")
+        True
+    """
+    name, params = parse_gate_spec(spec)
+    threshold = getattr(GATES.get(name), "threshold_name", "")
+    rest = sorted((k, v) for k, v in params.items() if k != threshold)
+    return name + (":" + ",".join(f"{k}={v}" for k, v in rest) if rest else "")
+
+
+def _is_reference(spec: str) -> bool:
+    """Whether ``spec`` is of the baseline's family (N-Skip), drawn as the reference."""
+    return gate_family(spec) == gate_family("baseline")
+
+
+def plan_ages(replanned: str) -> list[int]:
+    """At every step, the age of the plan the gate judged: steps since that plan was made.
+
+    A replan step gets the age of the plan it dropped; step 0 (no plan yet) gets 0.
+
+    Examples:
+        >>> plan_ages("1001010")
+        [0, 1, 2, 3, 1, 2, 1]
+    """
+    ages, age = [], None
+    for flag in replanned:
+        judged = 0 if age is None else age + 1
+        ages.append(judged)
+        age = 0 if flag == "1" else judged
+    return ages
+
+
+def _figure(size: tuple[float, float]):
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=size)
+    return fig, fig.subplots()
+
+
+def _save(fig, path: Path) -> Path:
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    return path
+
+
+def plot_reward_vs_replanning(rows: Sequence[Mapping], path: str | os.PathLike, title: str = "") -> Path:
+    """Reward (mean ± std over seeds) against replanning rate, one curve per :func:`gate_family`.
+
+    N-Skip and the baseline make one dashed reference curve. ``rows`` are
+    :func:`table_rows`'.
+    """
+    families = defaultdict(list)
+    for row in rows:
+        families[gate_family(row["spec"])].append(row)
+    reference, baseline = gate_family("baseline"), parse_gate_spec("baseline")
+    fig, ax = _figure((7, 4.5))
+    for family, members in families.items():
+        members = sorted(members, key=lambda r: r["RcPer"])
+        style = dict(marker="s", ls="--") if family == reference else dict(marker="o")
+        with_baseline = any(parse_gate_spec(r["spec"]) == baseline for r in members)
+        ax.errorbar([r["RcPer"] * 100 for r in members], [r["Rw"] for r in members],
+                    yerr=[r["RwSTD"] for r in members], label=family + (" and baseline" if with_baseline else ""),
+                    capsize=2, ms=4, **style)
+    ax.set_xlabel("replanning rate [% of steps]")
+    ax.set_ylabel("episode reward (mean ± std over seeds)")
+    ax.set_title(title)
+    ax.invert_xaxis()
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    return _save(fig, Path(path))
+
+
+def plot_trajectory_quality(records: Sequence[Mapping], path: str | os.PathLike) -> Path | None:
+    """Mean and smallest prediction error against steps executed without replanning, over the N-Skip episodes.
+
+    ``None`` (and no file) when ``records`` holds no episode of N-Skip or the baseline.
+    """
+    reference = [r for r in records if _is_reference(r["spec"])]
+    if not reference:
+        return None
+    horizon = len(reference[0]["err_sum"])
+    tot, cnt, low = torch.zeros(horizon), torch.zeros(horizon), torch.full((horizon,), float("inf"))
+    for r in reference:
+        tot += torch.tensor(r["err_sum"])
+        cnt += torch.tensor(r["err_cnt"])
+        low = torch.minimum(low, torch.tensor([float("inf") if x is None else x for x in r["err_min"]]))
+    keep = cnt > 0
+    fig, ax = _figure((6, 4))
+    ax.plot(torch.arange(horizon)[keep], (tot / cnt.clamp_min(1))[keep], marker="o", label="mean error")
+    ax.plot(torch.arange(horizon)[keep], low[keep], marker="v", label="min error")
+    ax.axhline(float(tot[0] / cnt[0].clamp_min(1)), color="gray", ls="--", label="mean error at step 0")
+    ax.set_xlabel("steps executed without replanning")
+    ax.set_ylabel("||s - ŝ|| (N-Skip episodes)")
+    ax.set_title("trajectory quality")
+    ax.grid(alpha=0.3)
+    ax.legend()
+    return _save(fig, Path(path))
+
+
+def plot_gate_scores(records: Sequence[Mapping], path: str | os.PathLike, min_count: int = 5) -> Path | None:
+    """Mean gate score against the age of the judged plan, one curve per label (N-Skip's episodes left out).
+
+    Only ages seen at least ``min_count`` times with a positive mean are
+    drawn. ``None`` (and no file) when no record has scores.
+    """
+    scored = [r for r in records if r.get("score") and r.get("replanned") and not _is_reference(r["spec"])]
+    if not scored:
+        return None
+    fig, ax = _figure((6.5, 4))
+    for label in dict.fromkeys(r["label"] for r in scored):
+        by_age = defaultdict(list)
+        for r in (r for r in scored if r["label"] == label):
+            for age, score in zip(plan_ages(r["replanned"]), r["score"]):
+                if score is not None and age > 0:
+                    by_age[age].append(score)
+        mean = {a: sum(v) / len(v) for a, v in by_age.items() if len(v) >= min_count}
+        ages = sorted(a for a, m in mean.items() if m > 0)
+        if ages:
+            ax.plot(ages, [mean[a] for a in ages], marker=".", label=label)
+    ax.set_yscale("log")
+    ax.set_xlabel("age of the judged plan [steps since it was made]")
+    ax.set_ylabel("mean gate score")
+    ax.set_title(f"gate score against plan age (ages seen ≥ {min_count} times; replans included)")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7)
+    return _save(fig, Path(path))
+
+
+def write_figures(records: Sequence[Mapping], rows: Sequence[Mapping], out: str | os.PathLike,
+                  title: str = "") -> list[Path]:
+    """``reward_vs_replanning.png``, ``trajectory_quality.png`` and ``gate_scores.png`` in ``out``; the paths written.
+
+    The last two are left out when no episode is of N-Skip, or none has gate scores.
+    """
+    out = Path(out)
+    paths = [plot_reward_vs_replanning(rows, out / "reward_vs_replanning.png", title),
+             plot_trajectory_quality(records, out / "trajectory_quality.png"),
+             plot_gate_scores(records, out / "gate_scores.png")]
+    return [p for p in paths if p is not None]
