@@ -61,7 +61,7 @@ def test_paper_tables_use_our_labels():
 def test_calibrate_nskip_and_resume(checkpoint, tmp_path):
     calibrate = load_example("calibrate")
     args = ["--checkpoint", checkpoint, "--gates", "nskip", "--targets", "0.5", "--episodes", "1",
-            "--iterations", "3", "--check-seeds", "2", "--out", str(tmp_path)]
+            "--iterations", "3", "--check-episodes", "2", "--out", str(tmp_path)]
     calibrate.main(args)
     (row,) = json.loads((tmp_path / "calibration.json").read_text())
     assert row["threshold"] == 1 and row["check_rates"] == [0.5, 0.5] and row["within_5pp"]

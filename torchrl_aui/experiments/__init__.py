@@ -4,6 +4,11 @@ See :mod:`torchrl_aui.experiments.calibration` and :mod:`torchrl_aui.experiments
 """
 from .calibration import CalibrationResult, calibrate_threshold
 from .sweep import BACKENDS, KEY_FIELD, JobError, SweepRunner, example_job, job_key, run_sweep
+from .calibration import (CALIBRATION_KEY, CHECK_SEED0, CalibrationTable, calibrate_gates, calibrate_job,
+                          calibration_markdown, parse_overrides, read_calibration, write_calibration)
+from .exp2 import (DEFAULT_GATES, EXP2_REPORT_COLUMNS, RUNS_KEY, Exp2Report, Exp2Result, exp2_job, exp2_markdown,
+                   exp2_report, exp2_table, plot_exp2, read_runs, run_exp2)
+from .paper_online import PAPER_ONLINE, PAPER_ONLINE_COLUMNS, paper_online_row
 from .exp1 import (EPISODE_KEY, PLANNER_FIELDS, TABLE_COLUMNS, Exp1Result, Pretrained, check_planner, episode_jobs,
                    gate_family, parse_planner, plan_ages, plot_gate_scores, plot_reward_vs_replanning,
                    plot_trajectory_quality, pretrained, pretrained_gate, run_episode, run_exp1, table_rows,
@@ -20,6 +25,30 @@ __all__ = [
     "example_job",
     "job_key",
     "run_sweep",
+    "CALIBRATION_KEY",
+    "CHECK_SEED0",
+    "CalibrationTable",
+    "calibrate_gates",
+    "calibrate_job",
+    "calibration_markdown",
+    "parse_overrides",
+    "read_calibration",
+    "write_calibration",
+    "DEFAULT_GATES",
+    "EXP2_REPORT_COLUMNS",
+    "RUNS_KEY",
+    "Exp2Report",
+    "Exp2Result",
+    "exp2_job",
+    "exp2_markdown",
+    "exp2_report",
+    "exp2_table",
+    "plot_exp2",
+    "read_runs",
+    "run_exp2",
+    "PAPER_ONLINE",
+    "PAPER_ONLINE_COLUMNS",
+    "paper_online_row",
     "EPISODE_KEY",
     "PLANNER_FIELDS",
     "TABLE_COLUMNS",

@@ -4,21 +4,36 @@
 gate hyper-parameter until the rate is reached; the per-run arithmetic is in
 :mod:`torchrl_aui.gates.calibrate` (:func:`~torchrl_aui.gates.threshold_for_rate`,
 :func:`~torchrl_aui.gates.pooled_threshold`).
+
+:func:`calibrate_gates` is the calibration experiment on a pre-trained
+checkpoint: one :func:`calibrate_job` per (gate spec, target), run and
+resumed by a :class:`~torchrl_aui.experiments.SweepRunner`, then checked on
+fresh episodes and written as ``calibration.json`` and ``calibration.md``.
 """
 from __future__ import annotations
 
+import json
 import math
+import os
 from dataclasses import dataclass, field
-from typing import Callable
+from pathlib import Path
+from typing import Any, Callable, Iterable, Mapping, Sequence
 
 import torch
 from tensordict import TensorDictBase
 from torchrl.envs import EnvBase
 
+from ..factory import make_planner
 from ..gated import GatedPlanner
-from ..gates import ReplanGate, threshold_for_rate
+from ..gates import GATES, ReplanGate, gate_label, make_gate, parse_gate_spec, threshold_for_rate
+from ..io import read_jsonl
+from ..tasks import make_env
+from ..training import load_pretrained
+from .sweep import KEY_FIELD, SweepRunner, job_key
 
-__all__ = ["CalibrationResult", "calibrate_threshold"]
+__all__ = ["CalibrationResult", "calibrate_threshold", "CalibrationTable", "calibrate_gates", "calibrate_job",
+           "read_calibration", "write_calibration", "calibration_markdown", "parse_overrides",
+           "PLANNER_FIELDS", "CALIBRATION_KEY", "CHECK_SEED0"]
 
 
 @dataclass
@@ -59,6 +74,15 @@ def _secant(history: list[tuple[float, float]], target: float, proposal: float) 
         return proposal
     step = (target - r_b) / slope
     return float(t_b * math.exp(max(min(step, math.log(4.0)), -math.log(4.0))))
+
+
+def _accepts(gate_factory: Callable[[float], ReplanGate], value: float) -> bool:
+    """Whether the gate takes the threshold ``value`` (the secant may step past a bounded range: FSA's ``c <= 1``)."""
+    try:
+        gate_factory(value)
+    except ValueError:
+        return False
+    return True
 
 
 def _run(env: EnvBase, policy, steps: int, episodes: int, gate: ReplanGate, seed: int | None) -> TensorDictBase:
@@ -103,7 +127,9 @@ def calibrate_threshold(
     runs then differ by the threshold alone, not by which episodes were
     drawn (a gate whose rate varies a lot between episodes, such as BICHO,
     otherwise sends the search back and forth); once a value too strict and one too loose are known, a
-    proposal outside them is replaced by their midpoint. The best run is
+    proposal outside them is replaced by their midpoint. A secant step to a
+    value the gate refuses (``gate_factory`` raises ``ValueError``, e.g. FSA's
+    percentile ``c > 1``) is dropped for the quantile proposal. The best run is
     returned. Rates count every step, so the forced replans after resets and
     used-up plans bound what can be reached (at least ``1 / H``).
 
@@ -178,7 +204,8 @@ def calibrate_threshold(
             break
         proposal = gate.threshold_from_score(value)
         if isinstance(proposal, float):
-            proposal = _secant(history, target_rate, proposal)
+            refined = _secant(history, target_rate, proposal)
+            proposal = refined if refined == proposal or _accepts(gate_factory, refined) else proposal
         if not strict_side < proposal < loose_side and math.isfinite(strict_side) and math.isfinite(loose_side):
             proposal = type(proposal)((strict_side + loose_side) / 2)
         if any(proposal == t for t, _ in history):
@@ -186,3 +213,393 @@ def calibrate_threshold(
         threshold = proposal
     best_threshold, best_rate = min(history, key=lambda h: abs(h[1] - target_rate))
     return CalibrationResult(best_threshold, best_rate, target_rate, history)
+
+
+# ------------------------------------------------------------------ the calibration experiment
+
+PLANNER_FIELDS = ("plan_horizon", "population", "elites", "iterations", "alpha", "particles")
+"""The preset fields that size the planner; :func:`calibrate_gates`'s ``planner`` overrides them."""
+
+CALIBRATION_KEY = ("spec", "target")
+"""The fields of a calibration job (and of its record) that identify it in ``calibration.jsonl``."""
+
+CHECK_SEED0 = 1000
+"""Check episode ``k`` of a calibrated threshold uses seed ``CHECK_SEED0 + k``, unseen in calibration (seed 0)."""
+
+TOLERANCE = 0.02
+"""The calibration search stops once the rate is this close to the target (:func:`calibrate_threshold`'s ``tol``)."""
+
+WITHIN = 0.05
+"""A calibration *meets* its target when the check episodes' rate is this close to it (``within_5pp``)."""
+
+
+def _value(text: str):
+    words = {"true": True, "false": False, "none": None}
+    if text.lower() in words:
+        return words[text.lower()]
+    for cast in (int, float):
+        try:
+            return cast(text)
+        except ValueError:
+            pass
+    return text
+
+
+def parse_overrides(items: str | Iterable[str] | None, accepted: Sequence[str] | None = None, *,
+                    what: str = "--set") -> dict:
+    """``["population=50", "alpha=0.2"]`` -> ``{"population": 50, "alpha": 0.2}``: the ``--set`` flags of a command.
+
+    Settings are ``key=value`` texts, one per item or comma-separated in one
+    (``population=50,alpha=0.2``). A value is read as an integer, then a
+    float, then ``true``/``false``/``none``, else kept as text; a
+    comma-separated part without ``=`` continues the value before it, which
+    becomes a tuple (``weight_decays=0,0,0``).
+
+    Args:
+        items: the texts (``None`` or empty: no overrides).
+        accepted: the field names allowed; ``None`` allows any.
+        what: how the error messages name the flag.
+
+    Raises:
+        ValueError: a setting that is not ``key=value``, a key given twice,
+            or one not in ``accepted``.
+
+    Examples:
+        >>> parse_overrides(["population=50", "alpha=0.2,weight_decays=0,0.5"])
+        {'population': 50, 'alpha': 0.2, 'weight_decays': (0, 0.5)}
+        >>> parse_overrides(["hidden=3"], accepted=("population", "particles"))
+        Traceback (most recent call last):
+        ...
+        ValueError: --set: unknown field 'hidden'; accepted: population, particles
+    """
+    values: dict[str, list] = {}
+    key = None
+    for part in (p.strip() for text in ([items] if isinstance(items, str) else items or ()) for p in text.split(",")):
+        if not part:
+            continue
+        name, eq, text = (t.strip() for t in part.partition("="))
+        if not eq:
+            if key is None:
+                raise ValueError(f"{what}: expected key=value, got {part!r}")
+            values[key].append(_value(part))
+            continue
+        if not name or not text:
+            raise ValueError(f"{what}: expected key=value, got {part!r}")
+        if name in values:
+            raise ValueError(f"{what}: {name!r} is given twice")
+        if accepted is not None and name not in accepted:
+            raise ValueError(f"{what}: unknown field {name!r}; accepted: {', '.join(accepted)}")
+        key, values[name] = name, [_value(text)]
+    return {k: v[0] if len(v) == 1 else tuple(v) for k, v in values.items()}
+
+
+def _calibration_spec(spec: str) -> tuple[str, dict]:
+    """``(name, params)`` of a gate spec to calibrate: a registered gate, its threshold left out."""
+    name, params = parse_gate_spec(spec)
+    if name not in GATES:
+        raise KeyError(f"gate spec {spec!r}: unknown gate {name!r}; known gates: {sorted(GATES)}")
+    threshold = GATES[name].threshold_name
+    if not threshold:
+        raise ValueError(f"gate spec {spec!r}: gate {name!r} ({GATES[name].__name__}) has no threshold_name, "
+                         f"so there is no threshold to calibrate")
+    if threshold in params:
+        raise ValueError(f"gate spec {spec!r} sets {threshold!r}, the threshold that calibration chooses; "
+                         f"leave it out, e.g. {_without(name, params, threshold)!r}")
+    return name, params
+
+
+def _without(name: str, params: dict, drop: str) -> str:
+    rest = ",".join(f"{k}={v}" for k, v in params.items() if k != drop)
+    return name + (":" + rest if rest else "")
+
+
+def _gate_factory(spec: str, model, planned: TensorDictBase, checkpoint: str) -> Callable[[float], ReplanGate]:
+    """Builds the gate of ``spec`` at a threshold, refitted to the checkpoint's model and planner data."""
+    name, params = _calibration_spec(spec)
+    threshold = GATES[name].threshold_name
+
+    def factory(value: float) -> ReplanGate:
+        gate = make_gate((name, {**params, threshold: value}))
+        if gate.refits_on_model_update and planned.shape[0] == 0:
+            raise ValueError(f"gate spec {spec!r} refits on the planner-collected transitions of {checkpoint}, "
+                             f"but its buffer holds only the random first episode; train at least one planner "
+                             f"episode")
+        gate.on_model_update(model, planned)
+        return gate
+
+    return factory
+
+
+@torch.no_grad()
+def _check(policy: GatedPlanner, task, steps: int, episodes: int) -> tuple[list[float], list[float]]:
+    """The replanning rate and reward of ``episodes`` fresh episodes (seeds ``CHECK_SEED0``..)."""
+    rates, rewards = [], []
+    for k in range(episodes):
+        env = policy.prepare_env(make_env(task))
+        env.set_seed(CHECK_SEED0 + k)
+        torch.manual_seed(CHECK_SEED0 + k)
+        policy.reset_counters()
+        td = env.rollout(steps, policy=policy)
+        rates.append(policy.replan_rate)
+        rewards.append(float(td["next", "reward"].sum()))
+    return rates, rewards
+
+
+def calibrate_job(job: Mapping[str, Any]) -> dict:
+    """Calibrates one gate spec to one target rate on a checkpoint, then checks it on fresh episodes.
+
+    The job function of :func:`calibrate_gates` (top-level, so that worker
+    processes and Ray receive it by name). It loads the checkpoint, builds
+    the planner with the preset's sizes and the ``planner`` overrides, and
+    runs :func:`calibrate_threshold` from the gate class's
+    :attr:`~torchrl_aui.gates.ReplanGate.initial_threshold` on ``episodes``
+    episodes of seed 0, with ``tol`` :data:`TOLERANCE`. Every gate it builds
+    first gets :meth:`~torchrl_aui.gates.ReplanGate.on_model_update` with
+    the checkpoint's model and buffer minus its random first episode (FSA
+    takes its error sample from it; other gates ignore it). The chosen
+    threshold then runs ``check_episodes`` episodes of seeds
+    :data:`CHECK_SEED0`... .
+
+    Args:
+        job: ``checkpoint`` (path), ``spec`` (a gate spec without its
+            threshold), ``target`` (rate), ``episodes``, ``iterations``,
+            ``check_episodes``; optional ``planner`` (preset overrides of
+            :data:`PLANNER_FIELDS`) and ``verbose`` (print every search run).
+
+    Returns:
+        The record: ``spec``, ``gate`` (label at the chosen threshold),
+        ``target``, ``threshold``, ``calibration_rate``,
+        ``calibration_episodes``, ``check_rate`` (mean over the check
+        episodes), ``check_rates``, ``check_rewards``, ``within_5pp``,
+        ``history`` (``[threshold, rate]`` per search run) and, with
+        overrides, ``planner``.
+    """
+    torch.set_num_threads(1)
+    spec, target, episodes = job["spec"], float(job["target"]), int(job["episodes"])
+    overrides = dict(job.get("planner") or {})
+    task, preset, model, buffer = load_pretrained(job["checkpoint"])
+    planner = make_planner(task, model, preset, **overrides)
+    factory = _gate_factory(spec, model, buffer[preset.task_horizon:], str(job["checkpoint"]))
+    name, params = _calibration_spec(spec)
+    cls = GATES[name]
+
+    def report(threshold, rate):
+        print(f"{spec} target {target:.2f}: {cls.threshold_name} {threshold:.4g} -> rate {rate:.3f} "
+              f"on {episodes} episodes", flush=True)
+
+    res = calibrate_threshold(make_env(task), planner, factory, target, initial=cls.initial_threshold,
+                              steps=preset.task_horizon, episodes=episodes, iterations=int(job["iterations"]),
+                              tol=TOLERANCE, seed=0, on_run=report if job.get("verbose") else None)
+    rates, rewards = _check(GatedPlanner(planner, factory(res.threshold)), task, preset.task_horizon,
+                            int(job["check_episodes"]))
+    check = sum(rates) / len(rates)
+    record = {"spec": spec, "gate": gate_label((name, {**params, cls.threshold_name: round(res.threshold, 4)})),
+              "target": target, "threshold": res.threshold, "calibration_rate": res.rate,
+              "calibration_episodes": episodes, "check_rate": check, "check_rates": rates,
+              "check_rewards": rewards, "within_5pp": abs(check - target) <= WITHIN, "history": res.history}
+    if overrides:
+        record["planner"] = overrides
+    return record
+
+
+@dataclass
+class CalibrationTable:
+    """What :func:`calibrate_gates` returns: every calibration of its folder, in table order.
+
+    Attributes:
+        records: one dict per (gate spec, target), as :func:`calibrate_job`
+            returns it, sorted by spec then falling target: every record of
+            the folder's ``calibration.jsonl``, also those of earlier calls
+            with other gates or targets.
+        out: the folder holding ``calibration.jsonl``, ``calibration.json``
+            and ``calibration.md`` (``None`` when not written).
+    """
+
+    records: list[dict]
+    out: Path | None = None
+
+    def markdown(self) -> str:
+        """The table of ``calibration.md``; see :func:`calibration_markdown`."""
+        return calibration_markdown(self.records)
+
+    def record(self, spec: str, target: float) -> dict:
+        """The record of ``spec`` at ``target``; a KeyError lists the (spec, target) pairs there are."""
+        for r in self.records:
+            if r["spec"] == spec and r["target"] == float(target):
+                return r
+        raise KeyError(f"no calibration of {spec!r} at target {target}; there are "
+                       f"{[(r['spec'], r['target']) for r in self.records]}")
+
+    def threshold(self, spec: str, target: float) -> float:
+        """The threshold chosen for ``spec`` at ``target``."""
+        return self.record(spec, target)["threshold"]
+
+
+def calibration_markdown(records: Sequence[Mapping]) -> str:
+    """The markdown table of calibration records: threshold, rates, their spread and the check reward.
+
+    Examples:
+        >>> record = {"gate": "NSKIP1", "target": 0.5, "threshold": 1, "calibration_episodes": 1,
+        ...           "calibration_rate": 0.5, "check_rate": 0.5, "check_rates": [0.5, 0.5],
+        ...           "check_rewards": [-3.0, -5.0], "within_5pp": True}
+        >>> print(calibration_markdown([record]).splitlines()[-1])
+        | NSKIP1 | 0.50 | 1 | 1 / 2 | 0.500 | 0.500 | 0.000 | 0.50-0.50 | yes | -4.0 |
+    """
+    lines = ["| gate | target | threshold | episodes (calibration / check) | rate (calibration) | "
+             "rate (check seeds) | s.e. | per-episode range | within ±5 pp | check reward |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
+    for r in records:
+        rates = torch.tensor(r["check_rates"], dtype=torch.float64)
+        se = float(rates.std() / len(rates) ** 0.5) if len(rates) > 1 else float("nan")
+        lines.append(f"| {r['gate']} | {r['target']:.2f} | {r['threshold']:.4g} | "
+                     f"{r['calibration_episodes']} / {len(rates)} | {r['calibration_rate']:.3f} | "
+                     f"{r['check_rate']:.3f} | {se:.3f} | {rates.min():.2f}-{rates.max():.2f} | "
+                     f"{'yes' if r['within_5pp'] else 'no'} | "
+                     f"{sum(r['check_rewards']) / len(r['check_rewards']):.1f} |")
+    return "\n".join(lines) + "\n"
+
+
+def read_calibration(log: str | os.PathLike) -> list[dict]:
+    """The records of a ``calibration.jsonl``, one per (spec, target), in table order, without their job key."""
+    records, seen = [], set()
+    for r in read_jsonl(log, what="calibration log"):
+        k = job_key(r, CALIBRATION_KEY)
+        if k not in seen:
+            seen.add(k)
+            records.append({f: v for f, v in r.items() if f != KEY_FIELD})
+    return sorted(records, key=lambda r: (r["spec"], -r["target"]))
+
+
+def write_calibration(records: Sequence[Mapping], out: str | os.PathLike) -> CalibrationTable:
+    """Writes ``out/calibration.json`` (the records) and ``out/calibration.md`` (:func:`calibration_markdown`)."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    records = [dict(r) for r in records]
+    (out / "calibration.json").write_text(json.dumps(records, indent=2))
+    (out / "calibration.md").write_text(calibration_markdown(records))
+    return CalibrationTable(records, out)
+
+
+def _add_job_keys(log: Path) -> int:
+    """Gives the records of a log written before the sweep runner their ``job_key``; how many it keyed.
+
+    Such a log (``examples/calibrate.py`` before issue #11) holds the same
+    records without the key, so the runner would run their jobs again. The
+    file is rewritten atomically, keyed records first as they were.
+    """
+    records = read_jsonl(log, what="calibration log")
+    old = [i for i, r in enumerate(records) if isinstance(r, dict) and KEY_FIELD not in r
+           and all(f in r for f in CALIBRATION_KEY)]
+    if not old:
+        return 0
+    for i in old:
+        records[i] = {KEY_FIELD: job_key(records[i], CALIBRATION_KEY), **records[i]}
+    tmp = log.with_name(log.name + ".tmp")
+    with open(tmp, "w") as f:
+        f.writelines(json.dumps(r) + "\n" for r in records)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, log)
+    return len(old)
+
+
+def _check_planner(log: Path, planner: dict) -> None:
+    """Refuses to add to a log whose records were calibrated with another planner."""
+    for r in read_jsonl(log, what="calibration log"):
+        if dict(r.get("planner") or {}) != planner:
+            raise ValueError(f"{log} holds calibrations with planner overrides {r.get('planner') or {}} "
+                             f"({r.get('spec')!r} at {r.get('target')}), not {planner}; use another out folder")
+
+
+def _positive_int(name: str, value) -> int:
+    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+        raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
+    return value
+
+
+def _calibration_jobs(checkpoint: str, gates: Sequence[str], targets: Sequence[float], episodes: int,
+                      iterations: int, check_episodes: int, planner: dict, verbose: bool) -> list[dict]:
+    if isinstance(gates, str) or not gates or not all(isinstance(g, str) for g in gates):
+        raise TypeError(f"gates must be a non-empty list of gate specs, got {gates!r}")
+    if isinstance(targets, (str, int, float)) or not targets:
+        raise TypeError(f"targets must be a non-empty list of rates, got {targets!r}")
+    gates, targets = list(gates), list(targets)
+    for target in targets:
+        if isinstance(target, bool) or not isinstance(target, (int, float)) or not 0.0 < target <= 1.0:
+            raise ValueError(f"a target rate must be a number in (0, 1], got {target!r}")
+    for spec in gates:
+        name, params = _calibration_spec(spec)
+        make_gate((name, {**params, GATES[name].threshold_name: GATES[name].initial_threshold}))
+    unknown = sorted(set(planner) - set(PLANNER_FIELDS))
+    if unknown:
+        raise ValueError(f"planner: unknown field(s) {unknown}; accepted: {', '.join(PLANNER_FIELDS)}")
+    sizes = {"episodes": episodes, "iterations": iterations, "check_episodes": check_episodes}
+    for name, value in sizes.items():
+        _positive_int(name, value)
+    return [{"checkpoint": checkpoint, "spec": spec, "target": float(target), **sizes, "planner": planner,
+             "verbose": verbose} for spec in gates for target in targets]
+
+
+def calibrate_gates(checkpoint: str | os.PathLike, gates: Sequence[str], targets: Sequence[float], *,
+                    out: str | os.PathLike, episodes: int = 6, iterations: int = 8, check_episodes: int = 10,
+                    planner: Mapping[str, Any] | None = None, runner: SweepRunner | None = None) -> CalibrationTable:
+    """The calibration experiment: a threshold per (gate spec, target rate), checked on fresh episodes.
+
+    Runs :func:`calibrate_job` for every pair through ``runner``, logging
+    each finished pair to ``out/calibration.jsonl`` (key
+    :data:`CALIBRATION_KEY`): a rerun skips the pairs there, so an
+    interrupted call resumes, and one with more gates or targets adds only
+    those. A log written before the sweep runner (records without
+    ``job_key``) is keyed in place first and resumes the same way. Then
+    ``calibration.json`` and ``calibration.md`` are written over every
+    record of the log.
+
+    Which threshold a gate has, where its search starts and what it needs
+    from the model is asked of the gate class (``threshold_name``,
+    ``initial_threshold``, ``on_model_update``), so a gate added with
+    :func:`~torchrl_aui.gates.register_gate` calibrates like the built-in ones.
+
+    Args:
+        checkpoint: a checkpoint written by :func:`~torchrl_aui.training.train`.
+        gates: gate specs without their threshold, e.g. ``["fut:lookahead=1", "fsa", "nskip"]``.
+        targets: replanning rates in ``(0, 1]``.
+        out: the folder of the log and tables.
+        episodes: calibration episodes per search run (seed 0, the same for every run).
+        iterations: search runs at most.
+        check_episodes: episodes of the chosen threshold on seeds
+            :data:`CHECK_SEED0`, ``CHECK_SEED0 + 1``...
+        planner: overrides of the checkpoint preset's :data:`PLANNER_FIELDS`,
+            e.g. ``{"population": 200}``; a folder holds one planner's calibrations.
+        runner: where the jobs run; default one job at a time in this process.
+            With ``runner.progress``, every search run and finished pair is printed.
+
+    Returns:
+        The :class:`CalibrationTable` of the folder.
+
+    Raises:
+        KeyError: an unknown gate name.
+        TypeError, ValueError: bad gates, targets, sizes or planner fields (the
+            message names the value and what is accepted); a gate spec that
+            sets its threshold; a folder calibrated with another planner.
+        torchrl_aui.experiments.JobError: a pair failed; the finished ones stay logged.
+    """
+    runner = SweepRunner() if runner is None else runner
+    planner = dict(planner or {})
+    jobs = _calibration_jobs(str(checkpoint), gates, targets, episodes, iterations, check_episodes, planner,
+                             runner.progress)
+    _, preset, _, _ = load_pretrained(checkpoint)
+    preset.replace(**planner)
+    log = Path(out) / "calibration.jsonl"
+    _add_job_keys(log)
+    _check_planner(log, planner)
+
+    def summary(job, r):
+        from tqdm.auto import tqdm
+
+        tqdm.write(f"{r['gate']:>20}  target {r['target']:.2f}  calibration {r['calibration_rate']:.3f}  "
+                   f"check {r['check_rate']:.3f} ({'ok' if r['within_5pp'] else 'MISS'})  "
+                   f"reward {sum(r['check_rewards']) / len(r['check_rewards']):.1f}")
+
+    runner.run(calibrate_job, jobs, log, key=CALIBRATION_KEY, on_result=summary if runner.progress else None,
+               desc="calibration")
+    return write_calibration(read_calibration(log), out)

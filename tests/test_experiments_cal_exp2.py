@@ -1,0 +1,269 @@
+"""The calibration experiment and Experiment II as library calls, on the tiny task."""
+from __future__ import annotations
+
+import json
+import shutil
+
+import pytest
+import torch
+from conftest import load_script
+
+import torchrl_aui.experiments.calibration as calibration
+import torchrl_aui.experiments.exp2 as exp2
+from torchrl_aui.analysis import MissingRunsError
+from torchrl_aui.experiments import (CalibrationTable, Exp2Report, calibrate_gates, exp2_report, paper_online_row,
+                                     read_calibration, run_exp2)
+from torchrl_aui.gated import GatedPlanner
+from torchrl_aui.gates import GATES, ReplanGate, make_gate, register_gate
+from torchrl_aui.io import read_jsonl
+from torchrl_aui.tasks import make_env
+from torchrl_aui.factory import make_planner
+from torchrl_aui.training import load_pretrained
+
+SIZES = dict(episodes=1, iterations=3, check_episodes=2)
+
+
+def _no_job(job):
+    raise AssertionError(f"job {job['spec']} at {job['target']} ran again")
+
+
+def test_calibrate_nskip_and_fsa_then_resume(checkpoint, tmp_path, monkeypatch):
+    table = calibrate_gates(checkpoint, ["nskip", "fsa"], [0.5], out=tmp_path, **SIZES)
+    assert isinstance(table, CalibrationTable) and [r["spec"] for r in table.records] == ["fsa", "nskip"]
+    nskip = table.record("nskip", 0.5)
+    assert nskip["threshold"] == 1 and nskip["check_rates"] == [0.5, 0.5] and nskip["within_5pp"]
+    assert nskip["history"][0][0] == GATES["nskip"].initial_threshold
+    row = "| NSKIP1 | 0.50 | 1 | 1 / 2 | 0.500 | 0.500 | 0.000 | 0.50-0.50 | yes |"
+    assert row in (tmp_path / "calibration.md").read_text()
+
+    fsa = table.record("fsa", 0.5)
+    assert fsa["history"][0][0] == GATES["fsa"].initial_threshold == 0.5
+    assert 0.0 < fsa["threshold"] <= 1.0 and abs(fsa["calibration_rate"] - 0.5) <= 0.1
+    task, preset, model, buffer = load_pretrained(checkpoint)  # the check episode again, by hand
+    gate = make_gate(("fsa", {"c": fsa["threshold"]}))
+    gate.on_model_update(model, buffer[preset.task_horizon:])
+    policy = GatedPlanner(make_planner(task, model, preset), gate)
+    env = policy.prepare_env(make_env(task))
+    env.set_seed(calibration.CHECK_SEED0)
+    torch.manual_seed(calibration.CHECK_SEED0)
+    env.rollout(preset.task_horizon, policy=policy)
+    assert policy.replan_rate == fsa["check_rates"][0]
+
+    saved = json.loads((tmp_path / "calibration.json").read_text())
+    assert saved == table.records and all("job_key" not in r for r in saved)
+    monkeypatch.setattr(calibration, "calibrate_job", _no_job)
+    assert calibrate_gates(checkpoint, ["nskip", "fsa"], [0.5], out=tmp_path, **SIZES).records == table.records
+    ran = []
+    monkeypatch.setattr(calibration, "calibrate_job", lambda job: ran.append(job["target"]) or {
+        **nskip, "target": job["target"]})
+    again = calibrate_gates(checkpoint, ["nskip"], [0.5, 0.25], out=tmp_path, **SIZES)
+    assert ran == [0.25] and len(again.records) == 3 and len(read_jsonl(tmp_path / "calibration.jsonl")) == 3
+
+
+def test_fsa_below_its_reachable_rate_stops_at_c_1(checkpoint, tmp_path):
+    """The secant step past FSA's percentile range (c > 1) is dropped instead of failing the job."""
+    (record,) = calibrate_gates(checkpoint, ["fsa"], [0.1], out=tmp_path, **SIZES).records
+    assert [t for t, _ in record["history"]] == [0.5, 1.0] and record["threshold"] == 1.0
+    assert not record["within_5pp"]
+
+
+def test_a_log_of_the_old_script_resumes(checkpoint, tmp_path, monkeypatch):
+    old = [{"spec": spec, "gate": gate, "target": 0.5, "threshold": t, "calibration_rate": 0.5,
+            "calibration_episodes": 6, "check_rate": 0.5, "check_rates": [0.5, 0.5], "check_rewards": [-1.0, -2.0],
+            "within_5pp": True, "history": [[t, 0.5]]}
+           for spec, gate, t in (("nskip", "NSKIP1", 1), ("fut:lookahead=1", "FUT01β1.5", 1.5))]
+    log = tmp_path / "calibration.jsonl"
+    log.write_text("".join(json.dumps(r) + "\n" for r in old) + '{"spec": "cb", "tar')  # and a line cut by a crash
+    monkeypatch.setattr(calibration, "calibrate_job", _no_job)
+    with pytest.warns(UserWarning, match="incomplete") as caught:
+        table = calibrate_gates(checkpoint, ["nskip"], [0.5], out=tmp_path, **SIZES)
+    assert not [w for w in caught if "job_key" in str(w.message)]
+    assert table.records == sorted(old, key=lambda r: r["spec"])  # the whole log's table, as before
+    assert [r["job_key"] for r in read_jsonl(log)] == ['{"spec":"nskip","target":0.5}',
+                                                       '{"spec":"fut:lookahead=1","target":0.5}']
+    assert read_calibration(log) == table.records
+
+
+class StepCap(ReplanGate):
+    """A gate unknown to the library: trusts plan steps below ``cap``; needs the model update first."""
+
+    threshold_name = "cap"
+    initial_threshold = 2.5
+    strict = True
+    updates: list[int] = []
+
+    def __init__(self, cap: float):
+        super().__init__()
+        self.cap = float(cap)
+        self.updated = False
+
+    def on_model_update(self, model, data):
+        self.updated = True
+        StepCap.updates.append(data.shape[0])
+
+    def trust(self, td, step):
+        if not self.updated:
+            raise RuntimeError("StepCap used before on_model_update")
+        return step.float() < self.cap, step.float()
+
+
+@pytest.fixture
+def stepcap():
+    register_gate("stepcap", StepCap)
+    StepCap.updates.clear()
+    yield
+    GATES.pop("stepcap")
+
+
+def test_a_newly_registered_gate_calibrates_without_a_library_edit(checkpoint, tmp_path, stepcap):
+    table = calibrate_gates(checkpoint, ["stepcap"], [0.5], out=tmp_path, **SIZES)
+    (record,) = table.records
+    assert record["history"][0] == [2.5, pytest.approx(1 / 3)]
+    assert 1.0 < record["threshold"] <= 2.0 + 1e-6 and record["check_rates"] == [0.5, 0.5] and record["within_5pp"]
+    assert record["gate"] == f"stepcap,cap={round(record['threshold'], 4)}"
+    assert set(StepCap.updates) == {30}  # the buffer minus its random first episode, for every gate built
+
+
+def test_calibrate_gates_refuses_bad_input(checkpoint, tmp_path):
+    def calibrate(gates=("nskip",), targets=(0.5,), **kwargs):
+        return calibrate_gates(checkpoint, list(gates), targets, out=tmp_path, **{**SIZES, **kwargs})
+
+    with pytest.raises(ValueError, match="sets 'n', the threshold that calibration chooses; "
+                                         "leave it out, e.g. 'nskip'"):
+        calibrate(["nskip:n=2"])
+    with pytest.raises(ValueError, match=r"sets 'beta'.*'fut:lookahead=1'"):
+        calibrate(["fut:beta=2,lookahead=1"])
+    with pytest.raises(KeyError, match="unknown gate 'nope'; known gates"):
+        calibrate(["nope"])
+    with pytest.raises(ValueError, match=r"in \(0, 1\], got 0"):
+        calibrate(targets=[0])
+    with pytest.raises(TypeError, match="targets must be a non-empty list"):
+        calibrate(targets=0.5)
+    with pytest.raises(ValueError, match=r"planner: unknown field\(s\) \['hidden'\]; accepted: plan_horizon"):
+        calibrate(planner={"hidden": 3})
+    with pytest.raises(ValueError, match="elites must be in"):
+        calibrate(planner={"elites": 1000})
+    with pytest.raises(ValueError, match="check_episodes must be an integer >= 1, got 0"):
+        calibrate(check_episodes=0)
+    other = {"spec": "nskip", "target": 0.5, "planner": {"population": 9}}
+    (tmp_path / "calibration.jsonl").write_text(json.dumps(other) + "\n")
+    with pytest.raises(ValueError, match=r"planner overrides \{'population': 9\}.*not \{\}; use another out folder"):
+        calibrate()
+
+
+def test_calibrate_script_flags(checkpoint, tmp_path, examples, capsys):
+    script = load_script("examples", "calibrate")
+    script.main(["--checkpoint", checkpoint, "--gates", "nskip", "--targets", "0.5", "--episodes", "1",
+                 "--iterations", "2", "--check-episodes", "1", "--set", "population=12,elites=3",
+                 "--out", str(tmp_path)])
+    (record,) = json.loads((tmp_path / "calibration.json").read_text())
+    assert record["planner"] == {"population": 12, "elites": 3} and record["check_rates"] == [0.5]
+    assert "| NSKIP1 | 0.50 | 1 | 1 / 1 |" in capsys.readouterr().out
+    with pytest.warns(FutureWarning, match="--check-seeds is renamed --check-episodes"):
+        script.main(["--checkpoint", checkpoint, "--gates", "nskip", "--targets", "0.25", "--episodes", "1",
+                     "--iterations", "1", "--check-seeds", "3", "--set", "population=12,elites=3",
+                     "--out", str(tmp_path)])
+    assert [len(r["check_rates"]) for r in json.loads((tmp_path / "calibration.json").read_text())] == [1, 3]
+
+
+@pytest.mark.parametrize("name", ["calibrate", "exp2", "exp2_report"])
+def test_every_script_help_shows_an_example(name, examples, capsys):
+    with pytest.raises(SystemExit):
+        load_script("examples", name).main(["--help"])
+    assert f"python examples/{name}.py --" in capsys.readouterr().out
+
+
+@pytest.fixture(scope="module")
+def exp2_runs(tmp_path_factory):
+    """Experiment II on the tiny task: 2 gates x 1 seed x 1 planner episode, 2 epochs of model fitting."""
+    out = tmp_path_factory.mktemp("exp2")
+    result = run_exp2("test_point1d", ["baseline", "nskip:n=2"], [0], episodes=1, out=out, overrides={"epochs": 2})
+    return result
+
+
+def test_run_exp2_and_its_report(exp2_runs, tmp_path, monkeypatch):
+    out = exp2_runs.out
+    assert json.loads((out / "experiment.json").read_text()) == exp2_runs.experiment == {
+        "task": "test_point1d", "preset": "cpu", "episodes": 1, "seeds": [0],
+        "methods": {"Baseline": "baseline", "NSKIP2": "nskip:n=2"}, "overrides": {"epochs": 2}}
+    assert [(r["label"], r["seed"]) for r in exp2_runs.records] == [("Baseline", 0), ("NSKIP2", 0)]
+    assert exp2_runs.records[0]["replan_rate"] == 1.0 and exp2_runs.records[1]["replan_rate"] == pytest.approx(1 / 3)
+    assert all((out / label / "seed0" / "checkpoint.pt").exists() for label in ("Baseline", "NSKIP2"))
+    monkeypatch.setattr(exp2, "exp2_job", lambda job: pytest.fail(f"run {job['label']} ran again"))
+    again = run_exp2("test_point1d", ["baseline", "nskip:n=2"], [0], episodes=1, out=out, overrides={"epochs": 2})
+    assert again.records == exp2_runs.records
+
+    report = exp2_runs.report(tmp_path)
+    assert isinstance(report, Exp2Report) and [r["Method"] for r in report.rows] == ["Baseline", "NSKIP2"]
+    assert report.row("Baseline")["compute vs baseline"] == 1.0
+    assert report.row("NSKIP2")["RcPer"] == pytest.approx(1 / 3)
+    lines = report.table_md.read_text().splitlines()
+    assert lines[0].startswith("test_point1d, preset cpu, epochs=2, 1 planner episodes, seeds [0]; baseline mean")
+    assert len(lines) == 4 + 2 and lines[4].startswith("| Baseline | ")
+    assert lines[5].startswith("| NSKIP2 | ") and lines[5].endswith("| – | – | – | – |")  # no paper numbers
+    assert report.figure.stat().st_size > 0 and len(report.table_csv.read_text().splitlines()) == 3
+    with pytest.raises(ValueError, match=r"baseline 'PETS' is not among the runs' gates \['Baseline', 'NSKIP2'\]"):
+        exp2_report(out, tmp_path, baseline="PETS")
+
+
+def test_exp2_resumes_a_run_mid_way_and_extends_it(exp2_runs, tmp_path):
+    out = tmp_path / "runs"
+    shutil.copytree(exp2_runs.out, out)
+    first = (out / "NSKIP2" / "seed0" / "metrics.csv").read_text().splitlines()
+    result = run_exp2("test_point1d", ["nskip:n=2"], [0], episodes=2, out=out, overrides={"epochs": 2})
+    rows = (out / "NSKIP2" / "seed0" / "metrics.csv").read_text().splitlines()
+    assert len(first) == 1 + 2 and len(rows) == 1 + 3  # episodes 0-1 kept, 2 added
+    assert [r.split(",")[:6] for r in rows[:3]] == [r.split(",")[:6] for r in first]  # up to the reward, error
+    assert len(read_jsonl(out / "runs.jsonl")) == 3 and result.records[0]["episodes"] == 2
+
+
+def test_exp2_report_names_the_missing_runs(exp2_runs, tmp_path, examples):
+    out = tmp_path / "runs"
+    shutil.copytree(exp2_runs.out, out)
+    experiment = json.loads((out / "experiment.json").read_text())
+    (out / "experiment.json").write_text(json.dumps({**experiment, "seeds": [0, 1]}))
+    with pytest.raises(MissingRunsError, match=r"incomplete runs: Baseline seed 1 \(0/1 planner episodes\); "
+                                               r"NSKIP2 seed 1 \(0/1 planner episodes\)$"):
+        exp2_report(out)
+    with pytest.raises(SystemExit, match="exp2_report: incomplete runs: Baseline seed 1"):
+        load_script("examples", "exp2_report").main(["--runs", str(out)])
+    assert not (out / "report").exists()
+
+
+def test_run_exp2_refuses_bad_input(exp2_runs, tmp_path):
+    def run(gates=("baseline",), seeds=(0,), **kwargs):
+        return run_exp2(kwargs.pop("task", "test_point1d"), list(gates), seeds, out=kwargs.pop("out", tmp_path),
+                        **{"episodes": 1, **kwargs})
+
+    with pytest.raises(TypeError, match=r"seeds must be a non-empty list of integers, e.g. \[0, 1, 2\], got 3"):
+        run(seeds=3)
+    with pytest.raises(ValueError, match="'nskip:n=2' and 'nskip:n=2' have the same label 'NSKIP2'"):
+        run(gates=["nskip:n=2", "nskip:n=2"])
+    with pytest.raises(ValueError, match=r"unknown preset field\(s\) \['hiden'\]; accepted: task_horizon"):
+        run(overrides={"hiden": 16})
+    with pytest.raises(KeyError, match="unknown task 'nope'"):
+        run(task="nope")
+    with pytest.raises(KeyError, match="unknown gate 'nope'"):
+        run(gates=["nope:x=1"])
+    with pytest.raises(ValueError, match="episodes must be an integer >= 1, got 0"):
+        run(episodes=0)
+    with pytest.raises(ValueError, match=r"another setting \(overrides: \{'epochs': 2\} there, \{\} now\)"):
+        run(out=exp2_runs.out)
+
+
+def test_exp2_script(tmp_path, examples, capsys):
+    load_script("examples", "exp2").main(["--task", "test_point1d", "--episodes", "1", "--seeds", "0",
+                                          "--gates", "nskip:n=2", "--set", "epochs=1", "--out", str(tmp_path)])
+    assert json.loads((tmp_path / "experiment.json").read_text())["overrides"] == {"epochs": 1}
+    assert "report with: python examples/exp2_report.py --runs" in capsys.readouterr().out
+    load_script("examples", "exp2_report").main(["--runs", str(tmp_path), "--baseline", "NSKIP2"])
+    assert "| NSKIP2 | " in capsys.readouterr().out
+    with pytest.warns(FutureWarning, match="--methods is renamed --gates"):
+        load_script("examples", "exp2").main(["--task", "test_point1d", "--episodes", "1", "--seeds", "0",
+                                              "--methods", "nskip:n=2", "--set", "epochs=1", "--out", str(tmp_path)])
+
+
+def test_paper_cp_block_by_our_labels():
+    assert paper_online_row("pets_cartpole", "Baseline") == {
+        "paper Rw": 181.68, "paper RcPer@Max": 1.0, "paper EpN@Max": 57, "paper RelEp#@Max": 58.0}
+    assert set(paper_online_row("test_point1d", "Baseline").values()) == {None}

@@ -1,0 +1,407 @@
+"""Experiment II as library calls: online training from scratch while the gates skip replanning, and its report.
+
+:func:`run_exp2` trains one run per (gate spec, seed), each a
+:func:`~torchrl_aui.training.train` call with that gate (the run
+``examples/train.py`` makes), through a
+:class:`~torchrl_aui.experiments.SweepRunner`. A run lives in
+``<out>/<gate label>/seed<k>/``; it checkpoints after every episode and
+resumes from there, and the runner logs each finished run to
+``<out>/runs.jsonl``, so a rerun skips the finished runs and continues the
+interrupted ones mid-run. :func:`exp2_report` reads the runs' ``metrics.csv``
+back and writes the table (beside the paper's numbers,
+:mod:`~torchrl_aui.experiments.paper_online`) and the figure; it refuses an
+incomplete set of runs and names what is missing.
+"""
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Mapping, Sequence
+
+import numpy as np
+import torch
+
+from ..analysis import EXP2_COLUMNS, MissingRunsError, exp2_row
+from ..gates import gate_label, make_gate
+from ..io import read_json
+from ..tasks import Preset, get_task
+from ..training import train
+from .paper_online import PAPER_ONLINE_COLUMNS, paper_online_row
+from .sweep import SweepRunner
+
+__all__ = ["DEFAULT_GATES", "RUNS_KEY", "EXP2_REPORT_COLUMNS", "Exp2Result", "Exp2Report", "run_exp2",
+           "exp2_job", "read_runs", "exp2_table", "exp2_markdown", "plot_exp2", "exp2_report"]
+
+DEFAULT_GATES = ("baseline", "nskip:n=3", "nskip:n=4", "fut:beta=4,lookahead=1", "bicho:beta=8,lookahead=10")
+"""The gates of the paper's Cartpole block (``baseline`` is PETS)."""
+
+RUNS_KEY = ("gate", "seed", "episodes")
+"""What identifies a run in ``runs.jsonl``: a rerun with more episodes continues every run from its checkpoint."""
+
+EXP2_REPORT_COLUMNS = ("Method", *EXP2_COLUMNS, "plan vs baseline", "compute vs baseline", "Rw / baseline",
+                       *PAPER_ONLINE_COLUMNS)
+"""The columns of the report's table."""
+
+_SETTING = ("task", "preset", "overrides")
+
+
+@dataclass
+class Exp2Result:
+    """What :func:`run_exp2` returns.
+
+    Attributes:
+        out: the folder of the runs, ``experiment.json`` and ``runs.jsonl``.
+        experiment: the content of ``experiment.json``: ``task``, ``preset``,
+            ``episodes``, ``seeds``, ``methods`` (``{label: spec}``) and ``overrides``.
+        records: one per (gate, seed), in that order: the job's fields,
+            ``best`` (the best planner episode's reward), ``replan_rate``
+            (over the planner episodes), ``wall`` (seconds of all iterations)
+            and ``job_key``.
+    """
+
+    out: Path
+    experiment: dict
+    records: list[dict]
+
+    def report(self, out: str | os.PathLike | None = None, *, baseline: str = "Baseline") -> "Exp2Report":
+        """:func:`exp2_report` of these runs."""
+        return exp2_report(self.out, out, baseline=baseline)
+
+
+def exp2_job(job: Mapping[str, Any]) -> dict:
+    """Trains (or resumes, or reads back) one Experiment II run; the job function of :func:`run_exp2`.
+
+    Args:
+        job: ``task``, ``preset`` (names), ``episodes``, ``seed``, ``gate``
+            (spec), ``out_dir``; optional ``overrides`` (preset fields; lists
+            become tuples) and further fields, copied to the record.
+
+    Returns:
+        The job's fields with ``best``, ``replan_rate`` and ``wall`` of its
+        first ``episodes`` planner episodes.
+    """
+    torch.set_num_threads(1)
+    overrides = {k: tuple(v) if isinstance(v, list) else v for k, v in (job.get("overrides") or {}).items()}
+    episodes = int(job["episodes"])
+    result = train(job["task"], job["preset"], episodes=episodes, seed=int(job["seed"]), out_dir=job["out_dir"],
+                   resume=True, gate=job["gate"], logger="csv", progress=False, **overrides)
+    rows = result.rows[: episodes + 1]
+    planned = rows[1:]
+    return {**job, "best": max(r["episode_reward"] for r in planned),
+            "replan_rate": sum(r["replans"] for r in planned) / sum(r["steps"] for r in planned),
+            "wall": sum(r["iteration_time"] for r in rows)}
+
+
+def _methods(gates: Sequence[str]) -> dict[str, str]:
+    """``{label: spec}``, refusing unknown or malformed specs and two specs of one label (one run folder)."""
+    if isinstance(gates, str) or not gates or not all(isinstance(g, str) for g in gates):
+        raise TypeError(f"gates must be a non-empty list of gate specs, got {gates!r}")
+    methods: dict[str, str] = {}
+    for spec in gates:
+        make_gate(spec)
+        label = gate_label(spec)
+        if label in methods:
+            raise ValueError(f"gate specs {methods[label]!r} and {spec!r} have the same label {label!r} "
+                             f"(and run folder); give each gate once")
+        methods[label] = spec
+    return methods
+
+
+def _seeds(seeds: Sequence[int]) -> list[int]:
+    if isinstance(seeds, (int, str)) or not seeds:
+        raise TypeError(f"seeds must be a non-empty list of integers, e.g. [0, 1, 2], got {seeds!r}")
+    seeds = list(seeds)
+    bad = [s for s in seeds if isinstance(s, bool) or not isinstance(s, int)]
+    if bad or len(set(seeds)) != len(seeds):
+        raise ValueError(f"seeds must be distinct integers, got {seeds!r}")
+    return seeds
+
+
+def _overrides(task: str, preset: str, overrides: Mapping[str, Any] | None) -> dict:
+    """The preset overrides as JSON holds them, after checking that the preset takes them."""
+    if not isinstance(task, str) or not isinstance(preset, str):
+        raise TypeError(f"task and preset must be registry names (change preset fields with overrides), "
+                        f"got {task!r} and {preset!r}")
+    base = get_task(task).preset(preset)
+    overrides = dict(overrides or {})
+    fields = [f.name for f in dataclasses.fields(Preset)]
+    unknown = sorted(set(overrides) - set(fields))
+    if unknown:
+        raise ValueError(f"overrides: unknown preset field(s) {unknown}; accepted: {', '.join(fields)}")
+    base.replace(**{k: tuple(v) if isinstance(v, list) else v for k, v in overrides.items()})
+    return json.loads(json.dumps(overrides))
+
+
+def _check_same_setting(path: Path, experiment: dict) -> None:
+    """Refuses to add runs of another task, preset or overrides to a folder of Experiment II runs."""
+    old = read_json(path, what="experiment description", default={})
+    if not old:
+        return
+    differ = [f"{f}: {old.get(f, {} if f == 'overrides' else None)!r} there, {experiment[f]!r} now"
+              for f in _SETTING if old.get(f, {} if f == "overrides" else None) != experiment[f]]
+    if differ:
+        raise ValueError(f"{path.parent} holds Experiment II runs of another setting ({'; '.join(differ)}); "
+                         f"use another out folder")
+
+
+def run_exp2(task: str, gates: Sequence[str], seeds: Sequence[int], *, preset: str = "cpu", episodes: int = 15,
+             out: str | os.PathLike, overrides: Mapping[str, Any] | None = None,
+             runner: SweepRunner | None = None) -> Exp2Result:
+    """Experiment II: one online training run from scratch per (gate spec, seed), resumable.
+
+    Every run is :func:`~torchrl_aui.training.train` with ``resume=True``,
+    ``episodes`` planner episodes after the random one, the preset with
+    ``overrides``, and the gate; it writes ``metrics.csv``, the csv logger's
+    files and ``checkpoint.pt`` to ``<out>/<gate label>/seed<k>/``.
+    ``experiment.json`` describes the call for :func:`exp2_report`.
+
+    Args:
+        task: a registered task name.
+        gates: gate specs, e.g. ``["baseline", "nskip:n=3", "fut:beta=4,lookahead=1"]``.
+        seeds: a list of run seeds, e.g. ``[0, 1, 2]``.
+        preset: the task's preset name.
+        episodes: planner episodes per run, at least 1.
+        out: the experiment's folder.
+        overrides: preset fields to replace, e.g. ``{"epochs": 2}``.
+        runner: where the runs go; default one at a time in this process.
+            With ``runner.progress`` a line is printed per finished run.
+
+    Returns:
+        An :class:`Exp2Result`.
+
+    Raises:
+        KeyError: an unknown task, preset or gate name.
+        TypeError, ValueError: bad gates, seeds, episodes or overrides (the
+            message names the value and what is accepted), or ``out`` holding
+            runs of another task, preset or overrides.
+        torchrl_aui.experiments.JobError: a run failed; the finished ones stay logged.
+    """
+    methods, seeds = _methods(gates), _seeds(seeds)
+    if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes < 1:
+        raise ValueError(f"episodes must be an integer >= 1, got {episodes!r}")
+    experiment = {"task": task, "preset": preset, "episodes": episodes, "seeds": seeds, "methods": methods,
+                  "overrides": _overrides(task, preset, overrides)}
+    out = Path(out)
+    _check_same_setting(out / "experiment.json", experiment)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "experiment.json").write_text(json.dumps(experiment, indent=2))
+    jobs = [{"task": task, "preset": preset, "episodes": episodes, "seed": seed, "gate": spec, "label": label,
+             "out_dir": str(out / label / f"seed{seed}"), "overrides": experiment["overrides"]}
+            for label, spec in methods.items() for seed in seeds]
+    runner = SweepRunner() if runner is None else runner
+
+    def summary(job, r):
+        from tqdm.auto import tqdm
+
+        tqdm.write(f"{r['label']} seed {r['seed']}: best {r['best']:.1f}, replan {r['replan_rate']:.0%}, "
+                   f"{r['wall']:.0f} s")
+
+    records = runner.run(exp2_job, jobs, out / "runs.jsonl", key=RUNS_KEY,
+                         on_result=summary if runner.progress else None, desc=f"exp2 runs ({task})")
+    return Exp2Result(out, experiment, records)
+
+
+# ------------------------------------------------------------------------------- the report
+
+def read_runs(root: str | os.PathLike, methods: Sequence[str], seeds: Sequence[int],
+              episodes: int) -> dict[str, dict[int, list[dict]]]:
+    """The metrics rows of every run, ``{label: {seed: rows}}``: the random and ``episodes`` planner episodes each.
+
+    Raises:
+        MissingRunsError: some runs are missing or have fewer episodes; the
+            message names every one of them with the episodes it has.
+    """
+    root = Path(root)
+    runs: dict[str, dict[int, list[dict]]] = {}
+    missing = []
+    for label in methods:
+        runs[label] = {}
+        for seed in seeds:
+            path = root / label / f"seed{seed}" / "metrics.csv"
+            rows = []
+            if path.exists():
+                with open(path) as f:
+                    rows = [{k: float(v) for k, v in r.items()} for r in csv.DictReader(f)]
+            if len(rows) < episodes + 1:
+                missing.append(f"{label} seed {seed} ({max(len(rows) - 1, 0)}/{episodes} planner episodes)")
+            runs[label][seed] = rows[: episodes + 1]
+    if missing:
+        raise MissingRunsError("incomplete runs: " + "; ".join(missing))
+    return runs
+
+
+def _baseline_episode_time(by_seed: Mapping[int, Sequence[Mapping]]) -> float:
+    """The mean iteration time of the planner episodes, over the seeds."""
+    return float(np.mean([np.mean([r["iteration_time"] for r in rows[1:]]) for rows in by_seed.values()]))
+
+
+def _plan_time(by_seed: Mapping[int, Sequence[Mapping]]) -> float:
+    return float(np.mean([sum(r["plan_time"] + r["gate_time"] for r in rows) for rows in by_seed.values()]))
+
+
+def _model_rows(by_seed: Mapping[int, Sequence[Mapping]]) -> float:
+    """Ensemble forward rows of planning and gating per run: the compute, independent of the machine's load."""
+    return float(np.mean([sum(r["plan_model_rows"] + r["gate_model_rows"] for r in rows)
+                          for rows in by_seed.values()]))
+
+
+def exp2_table(runs: Mapping[str, Mapping[int, Sequence[Mapping]]], *, task: str,
+               baseline: str = "Baseline") -> list[dict]:
+    """One row per gate with :data:`EXP2_REPORT_COLUMNS`: the paper's columns and ours, ratios to ``baseline``.
+
+    Our columns are :func:`~torchrl_aui.analysis.exp2_row`'s; the paper's
+    come from :func:`~torchrl_aui.experiments.paper_online.paper_online_row`.
+
+    Args:
+        runs: :func:`read_runs`'s ``{label: {seed: rows}}``.
+        task: the task name, which picks the paper's block.
+        baseline: the label the ratios are taken to.
+
+    Raises:
+        ValueError: ``baseline`` is not one of the labels.
+    """
+    if baseline not in runs:
+        raise ValueError(f"baseline {baseline!r} is not among the runs' gates {list(runs)}; "
+                         f"pass one of them as the baseline")
+    base = runs[baseline]
+    base_ep, base_plan, base_rows = _baseline_episode_time(base), _plan_time(base), _model_rows(base)
+    table = []
+    for label, by_seed in runs.items():
+        row = {"Method": label, **exp2_row(by_seed, base_ep)}
+        row["plan vs baseline"] = row["plan time [s]"] / base_plan
+        row["compute vs baseline"] = _model_rows(by_seed) / base_rows
+        row.update(paper_online_row(task, label))
+        table.append(row)
+    base_rw = next(r["Rw"] for r in table if r["Method"] == baseline)
+    for row in table:
+        row["Rw / baseline"] = row["Rw"] / base_rw
+    return table
+
+
+def _fmt(value) -> str:
+    if value is None:
+        return "–"
+    if isinstance(value, float):
+        return f"{value:.3f}" if abs(value) < 10 else f"{value:.1f}"
+    return str(value)
+
+
+def exp2_markdown(table: Sequence[Mapping], experiment: Mapping, baseline_episode_time: float) -> str:
+    """The report's ``table.md``: a line on the setting, then the table of :func:`exp2_table`'s rows."""
+    setting = f"{experiment['task']}, preset {experiment['preset']}"
+    if experiment.get("overrides"):
+        setting += ", " + ", ".join(f"{k}={v}" for k, v in experiment["overrides"].items())
+    lines = [f"{setting}, {experiment['episodes']} planner episodes, seeds {experiment['seeds']}; "
+             f"baseline mean iteration time {baseline_episode_time:.1f} s", "",
+             "| " + " | ".join(EXP2_REPORT_COLUMNS) + " |", "|" + "---|" * len(EXP2_REPORT_COLUMNS)]
+    lines += ["| " + " | ".join(_fmt(r[c]) for c in EXP2_REPORT_COLUMNS) + " |" for r in table]
+    return "\n".join(lines) + "\n"
+
+
+def plot_exp2(runs: Mapping[str, Mapping[int, Sequence[Mapping]]], baseline_episode_time: float,
+              path: str | os.PathLike, experiment: Mapping) -> Path:
+    """The report's figure: reward against relative wall time, replanning rate and prediction error by episode."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(3, 1, figsize=(7, 10), sharex=False)
+    for label, by_seed in runs.items():
+        rew = np.array([[r["episode_reward"] for r in rows] for rows in by_seed.values()])
+        t = np.array([np.cumsum([r["iteration_time"] for r in rows]) for rows in by_seed.values()])
+        t = t / baseline_episode_time
+        rate = np.array([[r["replan_rate"] for r in rows] for rows in by_seed.values()])
+        err = np.array([[r["pred_error"] for r in rows] for rows in by_seed.values()])
+        x = t.mean(0)
+        (line,) = axes[0].plot(x, rew.mean(0), marker="o", ms=3, label=label)
+        axes[0].fill_between(x, rew.min(0), rew.max(0), color=line.get_color(), alpha=0.15)
+        axes[0].axvline(x[-1], color=line.get_color(), ls=":", lw=1)
+        ep = np.arange(rew.shape[1])
+        axes[1].plot(ep[1:], rate.mean(0)[1:] * 100, marker="o", ms=3, label=label)
+        axes[2].plot(ep[1:], err[:, 1:].mean(0), marker="o", ms=3, label=label)
+    axes[0].set_xlabel("relative wall time [baseline episodes]")
+    axes[0].set_ylabel("episode reward (mean, min-max band)")
+    axes[1].set_xlabel("episode")
+    axes[1].set_ylabel("replanning rate [%]")
+    axes[2].set_xlabel("episode")
+    axes[2].set_ylabel("mean ||s - ŝ|| of executed steps")
+    axes[0].set_title(f"Experiment II, {experiment['task']} ({experiment['preset']} preset, "
+                      f"{len(experiment['seeds'])} seeds)")
+    for ax in axes:
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return Path(path)
+
+
+@dataclass
+class Exp2Report:
+    """What :func:`exp2_report` returns.
+
+    Attributes:
+        rows: :func:`exp2_table`'s rows, keyed by :data:`EXP2_REPORT_COLUMNS`.
+        markdown: the text of ``table.md``.
+        out: the folder holding ``table.md``, ``table.csv`` and ``exp2.png``.
+    """
+
+    rows: list[dict]
+    markdown: str
+    out: Path
+
+    @property
+    def table_md(self) -> Path:
+        return self.out / "table.md"
+
+    @property
+    def table_csv(self) -> Path:
+        return self.out / "table.csv"
+
+    @property
+    def figure(self) -> Path:
+        return self.out / "exp2.png"
+
+    def row(self, label: str) -> dict:
+        """The row of ``label``; a KeyError lists the labels there are."""
+        for r in self.rows:
+            if r["Method"] == label:
+                return r
+        raise KeyError(f"no row {label!r}; rows: {[r['Method'] for r in self.rows]}")
+
+
+def exp2_report(runs_dir: str | os.PathLike, out: str | os.PathLike | None = None, *,
+                baseline: str = "Baseline") -> Exp2Report:
+    """The table and figure of the Experiment II runs in ``runs_dir`` (as :func:`run_exp2` wrote them).
+
+    Reads ``experiment.json`` and every (gate, seed) run's ``metrics.csv``,
+    and writes ``table.md`` (:func:`exp2_markdown`), ``table.csv`` and
+    ``exp2.png`` (:func:`plot_exp2`) to ``out`` (default ``<runs_dir>/report``).
+    On ``pets_cartpole`` the paper's numbers stand beside ours.
+
+    Raises:
+        torchrl_aui.io.LoadError: no readable ``experiment.json``.
+        MissingRunsError: some runs are missing or unfinished (each is named);
+            nothing is written.
+        ValueError: ``baseline`` is not one of the runs' labels.
+    """
+    root = Path(runs_dir)
+    experiment = read_json(root / "experiment.json", what="experiment description")
+    runs = read_runs(root, experiment["methods"], experiment["seeds"], experiment["episodes"])
+    table = exp2_table(runs, task=experiment["task"], baseline=baseline)
+    base_ep = _baseline_episode_time(runs[baseline])
+    out = Path(out) if out is not None else root / "report"
+    out.mkdir(parents=True, exist_ok=True)
+    result = Exp2Report(table, exp2_markdown(table, experiment, base_ep), out)
+    result.table_md.write_text(result.markdown)
+    with open(result.table_csv, "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=list(EXP2_REPORT_COLUMNS))
+        writer.writeheader()
+        writer.writerows({c: r[c] for c in EXP2_REPORT_COLUMNS} for r in table)
+    plot_exp2(runs, base_ep, result.figure, experiment)
+    return result
