@@ -23,18 +23,8 @@ Library: torchrl_aui.experiments.calibrate_gates.
 from __future__ import annotations
 
 import argparse
-import warnings
 
-from torchrl_aui.experiments import SweepRunner, calibrate_gates, parse_overrides
-from torchrl_aui.experiments.calibration import PLANNER_FIELDS
-
-
-class _Renamed(argparse.Action):
-    """An old name of a flag: still accepted, with a warning."""
-
-    def __call__(self, parser, namespace, values, option_string=None):
-        warnings.warn(f"{option_string} is renamed {self.const}; the old name will go", FutureWarning, stacklevel=2)
-        setattr(namespace, self.dest, values)
+from torchrl_aui.experiments import PLANNER_FIELDS, SweepRunner, calibrate_gates, parse_overrides
 
 
 def main(argv=None):
@@ -50,8 +40,6 @@ def main(argv=None):
     p.add_argument("--set", nargs="+", action="extend", default=[], metavar="KEY=VALUE",
                    help=f"planner sizes: {', '.join(PLANNER_FIELDS)}")
     p.add_argument("--out", default="runs/calibration")
-    p.add_argument("--check-seeds", type=int, dest="check_episodes", action=_Renamed, const="--check-episodes",
-                   help=argparse.SUPPRESS)
     SweepRunner.add_arguments(p)
     args = p.parse_args(argv)
     table = calibrate_gates(args.checkpoint, args.gates, args.targets, out=args.out, episodes=args.episodes,

@@ -20,17 +20,8 @@ Library: torchrl_aui.experiments.run_exp2.
 from __future__ import annotations
 
 import argparse
-import warnings
 
 from torchrl_aui.experiments import DEFAULT_GATES, SweepRunner, parse_overrides, run_exp2
-
-
-class _Renamed(argparse.Action):
-    """An old name of a flag: still accepted, with a warning."""
-
-    def __call__(self, parser, namespace, values, option_string=None):
-        warnings.warn(f"{option_string} is renamed {self.const}; the old name will go", FutureWarning, stacklevel=2)
-        setattr(namespace, self.dest, values)
 
 
 def main(argv=None):
@@ -44,7 +35,6 @@ def main(argv=None):
     p.add_argument("--set", nargs="+", action="extend", default=[], metavar="KEY=VALUE",
                    help="preset fields to replace, e.g. epochs=2")
     p.add_argument("--out", default="runs/exp2")
-    p.add_argument("--methods", nargs="+", dest="gates", action=_Renamed, const="--gates", help=argparse.SUPPRESS)
     SweepRunner.add_arguments(p)
     args = p.parse_args(argv)
     result = run_exp2(args.task, args.gates, args.seeds, preset=args.preset, episodes=args.episodes, out=args.out,

@@ -8,6 +8,9 @@ from pathlib import Path
 
 KILL_SEED = 2
 
+REGISTERED: dict[str, float] = {}
+"""Filled by importing ``sweep_plugin`` (a stand-in for a module that registers a task or a gate)."""
+
 
 def record_call(job: dict) -> dict:
     """A value seeded by the job alone; appends ``"<setting> <seed> <pid>"`` to ``job["calls"]``."""
@@ -29,6 +32,11 @@ def fail_on_seed(job: dict) -> dict:
     if job["seed"] == KILL_SEED:
         raise RuntimeError(f"seed {job['seed']} fails")
     return record_call(job)
+
+
+def uses_the_plugin(job: dict) -> dict:
+    """Fails unless ``sweep_plugin`` was imported in this process."""
+    return {"seed": job["seed"], "value": REGISTERED["plugin"], "pid": os.getpid()}
 
 
 def returns_a_set(job: dict) -> dict:

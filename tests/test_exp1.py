@@ -4,6 +4,7 @@ from __future__ import annotations
 import csv
 import json
 import os
+import shutil
 import warnings
 from collections import Counter
 from pathlib import Path
@@ -13,7 +14,7 @@ import torch
 from conftest import ROOT, load_script
 
 import torchrl_aui.experiments.exp1 as exp1_lib
-from torchrl_aui.experiments import (KEY_FIELD, TABLE_COLUMNS, JobError, SweepRunner, gate_family, parse_planner,
+from torchrl_aui.experiments import (EPISODE_KEY, KEY_FIELD, TABLE_COLUMNS, JobError, SweepRunner, gate_family, parse_planner,
                                      plan_ages, pretrained, pretrained_gate, run_episode, run_exp1)
 from torchrl_aui.gates import FSA
 from torchrl_aui.io import read_jsonl
@@ -131,10 +132,19 @@ def test_a_log_of_the_old_script_resumes(checkpoint, local_sweep, tmp_path, monk
 
 @pytest.mark.parametrize("log", sorted((ROOT / "docs" / "results").glob("exp1*/episodes.jsonl")),
                          ids=lambda p: p.parent.name)
-def test_every_committed_log_counts_as_finished(log):
-    records = read_jsonl(log, repair=False)
-    finished = exp1_lib._unkeyed_records(log, records[0].get("planner") or {})
-    assert len(finished) == len(records)
+def test_every_committed_log_counts_as_finished(log, tmp_path):
+    copy = tmp_path / "episodes.jsonl"
+    shutil.copy(log, copy)
+    records = read_jsonl(copy, repair=False)
+    jobs = [dict(zip(EPISODE_KEY, k)) for k in dict.fromkeys((r["spec"], r["seed"]) for r in records)]
+
+    def never(job):
+        raise AssertionError(f"{job} ran again")
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        done = SweepRunner(progress=False).run(never, jobs, copy, key=EPISODE_KEY)
+    assert [(r["spec"], r["seed"]) for r in done] == [(j["spec"], j["seed"]) for j in jobs]
 
 
 def test_gates_learn_from_the_pretraining_data_without_its_random_episode(checkpoint):
@@ -155,7 +165,7 @@ def test_planner_overrides_and_bad_input_are_named(checkpoint, tmp_path):
     assert record["replanned"] == "1000" * 7 + "10"
     with pytest.raises(ValueError, match=r"unknown planner field\(s\) \['hidden'\]; known: plan_horizon, "):
         parse_planner(["hidden=3"])
-    with pytest.raises(ValueError, match=r"population='many': the value must be a number"):
+    with pytest.raises(ValueError, match=r"planner field 'population' must be a number, got 'many'"):
         parse_planner("population=many")
     with pytest.raises(ValueError, match="expected key=value"):
         parse_planner(["population"])

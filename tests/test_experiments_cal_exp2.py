@@ -79,8 +79,7 @@ def test_a_log_of_the_old_script_resumes(checkpoint, tmp_path, monkeypatch):
         table = calibrate_gates(checkpoint, ["nskip"], [0.5], out=tmp_path, **SIZES)
     assert not [w for w in caught if "job_key" in str(w.message)]
     assert table.records == sorted(old, key=lambda r: r["spec"])  # the whole log's table, as before
-    assert [r["job_key"] for r in read_jsonl(log)] == ['{"spec":"nskip","target":0.5}',
-                                                       '{"spec":"fut:lookahead=1","target":0.5}']
+    assert read_jsonl(log) == old  # the old records stay as they were; the cut line is gone
     assert read_calibration(log) == table.records
 
 
@@ -139,7 +138,7 @@ def test_calibrate_gates_refuses_bad_input(checkpoint, tmp_path):
         calibrate(targets=[0])
     with pytest.raises(TypeError, match="targets must be a non-empty list"):
         calibrate(targets=0.5)
-    with pytest.raises(ValueError, match=r"planner: unknown field\(s\) \['hidden'\]; accepted: plan_horizon"):
+    with pytest.raises(ValueError, match=r"unknown planner field\(s\) \['hidden'\]; known: plan_horizon"):
         calibrate(planner={"hidden": 3})
     with pytest.raises(ValueError, match="elites must be in"):
         calibrate(planner={"elites": 1000})
@@ -147,7 +146,7 @@ def test_calibrate_gates_refuses_bad_input(checkpoint, tmp_path):
         calibrate(check_episodes=0)
     other = {"spec": "nskip", "target": 0.5, "planner": {"population": 9}}
     (tmp_path / "calibration.jsonl").write_text(json.dumps(other) + "\n")
-    with pytest.raises(ValueError, match=r"planner overrides \{'population': 9\}.*not \{\}; use another out folder"):
+    with pytest.raises(ValueError, match=r"another planner config \(\{\"population\": 9\}\) than \{\}; use another out folder"):
         calibrate()
 
 
@@ -159,10 +158,9 @@ def test_calibrate_script_flags(checkpoint, tmp_path, examples, capsys):
     (record,) = json.loads((tmp_path / "calibration.json").read_text())
     assert record["planner"] == {"population": 12, "elites": 3} and record["check_rates"] == [0.5]
     assert "| NSKIP1 | 0.50 | 1 | 1 / 1 |" in capsys.readouterr().out
-    with pytest.warns(FutureWarning, match="--check-seeds is renamed --check-episodes"):
-        script.main(["--checkpoint", checkpoint, "--gates", "nskip", "--targets", "0.25", "--episodes", "1",
-                     "--iterations", "1", "--check-seeds", "3", "--set", "population=12,elites=3",
-                     "--out", str(tmp_path)])
+    script.main(["--checkpoint", checkpoint, "--gates", "nskip", "--targets", "0.25", "--episodes", "1",
+                 "--iterations", "1", "--check-episodes", "3", "--set", "population=12", "elites=3",
+                 "--out", str(tmp_path)])
     assert [len(r["check_rates"]) for r in json.loads((tmp_path / "calibration.json").read_text())] == [1, 3]
 
 
@@ -258,9 +256,6 @@ def test_exp2_script(tmp_path, examples, capsys):
     assert "report with: python examples/exp2_report.py --runs" in capsys.readouterr().out
     load_script("examples", "exp2_report").main(["--runs", str(tmp_path), "--baseline", "NSKIP2"])
     assert "| NSKIP2 | " in capsys.readouterr().out
-    with pytest.warns(FutureWarning, match="--methods is renamed --gates"):
-        load_script("examples", "exp2").main(["--task", "test_point1d", "--episodes", "1", "--seeds", "0",
-                                              "--methods", "nskip:n=2", "--set", "epochs=1", "--out", str(tmp_path)])
 
 
 def test_paper_cp_block_by_our_labels():

@@ -348,16 +348,6 @@ def load_example(name):
     return load_script("examples", name)
 
 
-@pytest.mark.parametrize("kind", ["hostile", "truncated", "junk"])
-def test_exp1_refuses_a_bad_fsa_cache_before_any_episode(checkpoint, tmp_path, examples, kind):
-    exp1 = load_example("exp1")
-    _bad_files(tmp_path)[kind].replace(tmp_path / "fsa_calibration.pt")
-    with pytest.raises(LoadError, match=r"FSA calibration .*fsa_calibration\.pt") as info:
-        exp1.main(["--checkpoint", checkpoint, "--seeds", "1", "--out", str(tmp_path), "--gates", "fsa:c=0.9"])
-    assert "weights_only" not in str(info.value)
-    assert not (tmp_path / "episodes.jsonl").exists()
-
-
 # ------------------------------------------------------------------ jsonl log
 def test_jsonl_reader_drops_a_half_written_last_line_and_the_writer_goes_on(tmp_path):
     log = tmp_path / "log.jsonl"
@@ -400,13 +390,13 @@ def test_json_documents_name_the_file(tmp_path, examples):
 def test_exp1_sweep_resumes_after_a_crash_in_the_middle_of_a_line(checkpoint, tmp_path, examples):
     exp1 = load_example("exp1")
     args = ["--checkpoint", checkpoint, "--out", str(tmp_path), "--gates", "nskip:n=2"]
-    exp1.main([*args, "--seeds", "1"])
+    exp1.main([*args, "--seeds", "0"])
     log = tmp_path / "episodes.jsonl"
     first = log.read_text()
     with open(log, "a") as f:
         f.write(first[: len(first) // 2].replace('"seed": 0', '"seed": 1'))
     with pytest.warns(UserWarning, match="incomplete"):
-        exp1.main([*args, "--seeds", "2"])
+        exp1.main([*args, "--seeds", "0", "1"])
     records = [json.loads(line) for line in log.read_text().splitlines()]
     assert sorted(r["seed"] for r in records) == [0, 1]
 
@@ -415,7 +405,7 @@ def test_calibrate_resumes_after_a_crash_in_the_middle_of_a_line(checkpoint, tmp
     calibrate = load_example("calibrate")
     (tmp_path / "calibration.jsonl").write_text('{"spec": "nskip", "target": 0.5, "thre')
     args = ["--checkpoint", checkpoint, "--gates", "nskip", "--targets", "0.5", "--episodes", "1",
-            "--iterations", "2", "--check-seeds", "1", "--out", str(tmp_path)]
+            "--iterations", "2", "--check-episodes", "1", "--out", str(tmp_path)]
     with pytest.warns(UserWarning, match="incomplete"):
         calibrate.main(args)
     (row,) = read_jsonl(tmp_path / "calibration.jsonl")

@@ -193,6 +193,33 @@ def test_log_records_without_a_key_do_not_count(tmp_path):
     assert len(read_jsonl(log)) == 2
 
 
+def test_log_records_without_a_key_count_by_their_key_fields(tmp_path):
+    log = tmp_path / "sweep.jsonl"
+    old = {"setting": "a", "seed": 0, "value": 1.0}  # written before the experiment used the runner
+    log.write_text(json.dumps(old) + "\n" + json.dumps({"other": 1}) + "\n")
+    jobs = [{"setting": "a", "seed": s} for s in (0, 1)]
+    with pytest.warns(UserWarning, match="1 record.* without a 'job_key' field"):  # only {"other": 1}
+        results = run_sweep(example_job, jobs, log, key=KEY)
+    assert results[0] == {KEY_FIELD: '{"seed":0,"setting":"a"}', **old}
+    assert results[1] == {KEY_FIELD: '{"seed":1,"setting":"a"}', **example_job(jobs[1])}
+    assert len(read_jsonl(log)) == 3
+
+
+@pytest.mark.parametrize("workers", [1, 2])
+def test_imports_run_in_the_driver_and_on_every_worker(tmp_path, workers, monkeypatch):
+    monkeypatch.delitem(sys.modules, "sweep_plugin", raising=False)
+    monkeypatch.setattr(sweep_jobs, "REGISTERED", {})
+    runner = SweepRunner(workers=workers, imports=["sweep_plugin"])
+    assert sweep_jobs.REGISTERED == {"plugin": 41.5}  # the driver imported it
+    results = runner.run(sweep_jobs.uses_the_plugin, [{"seed": s} for s in range(3)], tmp_path / "log.jsonl")
+    assert [r["value"] for r in results] == [41.5] * 3  # a spawned worker has it only by importing it
+    assert ({r["pid"] for r in results} == {os.getpid()}) == (workers == 1)
+    with pytest.raises(ModuleNotFoundError, match="no_such_plugin"):
+        SweepRunner(imports=["no_such_plugin"])
+    with pytest.raises(TypeError, match="a list of module names"):
+        SweepRunner(imports="sweep_plugin")
+
+
 def test_ray_missing_tells_how_to_install(tmp_path, monkeypatch):
     monkeypatch.setitem(sys.modules, "ray", None)
     with pytest.raises(ImportError, match=r'pip install -e "\.\[ray\]"'):
@@ -226,3 +253,4 @@ def test_runner_flags():
     runner = SweepRunner.from_args(parser.parse_args(["--backend", "ray", "--workers", "4", "--address", "auto"]))
     assert runner == SweepRunner(backend="ray", workers=4, address="auto", progress=True)
     assert SweepRunner.from_args(parser.parse_args([]), progress=False) == SweepRunner()
+    assert SweepRunner.from_args(parser.parse_args(["--import", "sweep_plugin"])).imports == ("sweep_plugin",)

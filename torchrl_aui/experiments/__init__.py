@@ -1,18 +1,22 @@
-"""Experiments as a library: threshold calibration and the sweep runner that every experiment runs its jobs with.
+"""Experiments as a library: Experiment I, Experiment II, threshold calibration, the paper's tables.
 
-See :mod:`torchrl_aui.experiments.calibration` and :mod:`torchrl_aui.experiments.sweep`.
+Each experiment is one call (:func:`run_exp1`, :func:`run_exp2` and
+:func:`exp2_report`, :func:`calibrate_gates`) whose jobs run through one
+resumable :class:`SweepRunner` (local processes or a Ray cluster). The
+``torchrl-aui`` command (:mod:`torchrl_aui.cli`) drives them.
 """
 from .calibration import CalibrationResult, calibrate_threshold
 from .sweep import BACKENDS, KEY_FIELD, JobError, SweepRunner, example_job, job_key, run_sweep
 from .calibration import (CALIBRATION_KEY, CHECK_SEED0, CalibrationTable, calibrate_gates, calibrate_job,
-                          calibration_markdown, parse_overrides, read_calibration, write_calibration)
+                          calibration_markdown, read_calibration, write_calibration)
 from .exp2 import (DEFAULT_GATES, EXP2_REPORT_COLUMNS, RUNS_KEY, Exp2Report, Exp2Result, exp2_job, exp2_markdown,
                    exp2_report, exp2_table, plot_exp2, read_runs, run_exp2)
 from .paper_online import PAPER_ONLINE, PAPER_ONLINE_COLUMNS, paper_online_row
-from .exp1 import (EPISODE_KEY, PLANNER_FIELDS, TABLE_COLUMNS, Exp1Result, Pretrained, check_planner, episode_jobs,
-                   gate_family, parse_planner, plan_ages, plot_gate_scores, plot_reward_vs_replanning,
-                   plot_trajectory_quality, pretrained, pretrained_gate, run_episode, run_exp1, table_rows,
+from .exp1 import (EPISODE_KEY, TABLE_COLUMNS, Exp1Result, episode_jobs, gate_family, plan_ages, plot_gate_scores,
+                   plot_reward_vs_replanning, plot_trajectory_quality, run_episode, run_exp1, table_rows,
                    write_figures, write_table)
+from .options import PLANNER_FIELDS, check_log_planner, check_planner, parse_overrides, parse_planner
+from .pretrained import Pretrained, pretrained, pretrained_gate
 from .paper import PAPER, PAPER_COLUMNS, SWEEPS
 
 __all__ = [
@@ -32,6 +36,7 @@ __all__ = [
     "calibrate_job",
     "calibration_markdown",
     "parse_overrides",
+    "check_log_planner",
     "read_calibration",
     "write_calibration",
     "DEFAULT_GATES",

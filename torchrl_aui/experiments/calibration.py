@@ -17,7 +17,7 @@ import math
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Iterable, Mapping, Sequence
+from typing import Any, Callable, Mapping, Sequence
 
 import torch
 from tensordict import TensorDictBase
@@ -28,12 +28,12 @@ from ..gated import GatedPlanner
 from ..gates import GATES, ReplanGate, gate_label, make_gate, parse_gate_spec, threshold_for_rate
 from ..io import read_jsonl
 from ..tasks import make_env
-from ..training import load_pretrained
+from .options import check_log_planner, check_planner
+from .pretrained import pretrained, pretrained_gate
 from .sweep import KEY_FIELD, SweepRunner, job_key
 
 __all__ = ["CalibrationResult", "calibrate_threshold", "CalibrationTable", "calibrate_gates", "calibrate_job",
-           "read_calibration", "write_calibration", "calibration_markdown", "parse_overrides",
-           "PLANNER_FIELDS", "CALIBRATION_KEY", "CHECK_SEED0"]
+           "read_calibration", "write_calibration", "calibration_markdown", "CALIBRATION_KEY", "CHECK_SEED0"]
 
 
 @dataclass
@@ -217,9 +217,6 @@ def calibrate_threshold(
 
 # ------------------------------------------------------------------ the calibration experiment
 
-PLANNER_FIELDS = ("plan_horizon", "population", "elites", "iterations", "alpha", "particles")
-"""The preset fields that size the planner; :func:`calibrate_gates`'s ``planner`` overrides them."""
-
 CALIBRATION_KEY = ("spec", "target")
 """The fields of a calibration job (and of its record) that identify it in ``calibration.jsonl``."""
 
@@ -231,66 +228,6 @@ TOLERANCE = 0.02
 
 WITHIN = 0.05
 """A calibration *meets* its target when the check episodes' rate is this close to it (``within_5pp``)."""
-
-
-def _value(text: str):
-    words = {"true": True, "false": False, "none": None}
-    if text.lower() in words:
-        return words[text.lower()]
-    for cast in (int, float):
-        try:
-            return cast(text)
-        except ValueError:
-            pass
-    return text
-
-
-def parse_overrides(items: str | Iterable[str] | None, accepted: Sequence[str] | None = None, *,
-                    what: str = "--set") -> dict:
-    """``["population=50", "alpha=0.2"]`` -> ``{"population": 50, "alpha": 0.2}``: the ``--set`` flags of a command.
-
-    Settings are ``key=value`` texts, one per item or comma-separated in one
-    (``population=50,alpha=0.2``). A value is read as an integer, then a
-    float, then ``true``/``false``/``none``, else kept as text; a
-    comma-separated part without ``=`` continues the value before it, which
-    becomes a tuple (``weight_decays=0,0,0``).
-
-    Args:
-        items: the texts (``None`` or empty: no overrides).
-        accepted: the field names allowed; ``None`` allows any.
-        what: how the error messages name the flag.
-
-    Raises:
-        ValueError: a setting that is not ``key=value``, a key given twice,
-            or one not in ``accepted``.
-
-    Examples:
-        >>> parse_overrides(["population=50", "alpha=0.2,weight_decays=0,0.5"])
-        {'population': 50, 'alpha': 0.2, 'weight_decays': (0, 0.5)}
-        >>> parse_overrides(["hidden=3"], accepted=("population", "particles"))
-        Traceback (most recent call last):
-        ...
-        ValueError: --set: unknown field 'hidden'; accepted: population, particles
-    """
-    values: dict[str, list] = {}
-    key = None
-    for part in (p.strip() for text in ([items] if isinstance(items, str) else items or ()) for p in text.split(",")):
-        if not part:
-            continue
-        name, eq, text = (t.strip() for t in part.partition("="))
-        if not eq:
-            if key is None:
-                raise ValueError(f"{what}: expected key=value, got {part!r}")
-            values[key].append(_value(part))
-            continue
-        if not name or not text:
-            raise ValueError(f"{what}: expected key=value, got {part!r}")
-        if name in values:
-            raise ValueError(f"{what}: {name!r} is given twice")
-        if accepted is not None and name not in accepted:
-            raise ValueError(f"{what}: unknown field {name!r}; accepted: {', '.join(accepted)}")
-        key, values[name] = name, [_value(text)]
-    return {k: v[0] if len(v) == 1 else tuple(v) for k, v in values.items()}
 
 
 def _calibration_spec(spec: str) -> tuple[str, dict]:
@@ -313,21 +250,11 @@ def _without(name: str, params: dict, drop: str) -> str:
     return name + (":" + rest if rest else "")
 
 
-def _gate_factory(spec: str, model, planned: TensorDictBase, checkpoint: str) -> Callable[[float], ReplanGate]:
+def _gate_factory(spec: str, checkpoint: str) -> Callable[[float], ReplanGate]:
     """Builds the gate of ``spec`` at a threshold, refitted to the checkpoint's model and planner data."""
     name, params = _calibration_spec(spec)
     threshold = GATES[name].threshold_name
-
-    def factory(value: float) -> ReplanGate:
-        gate = make_gate((name, {**params, threshold: value}))
-        if gate.refits_on_model_update and planned.shape[0] == 0:
-            raise ValueError(f"gate spec {spec!r} refits on the planner-collected transitions of {checkpoint}, "
-                             f"but its buffer holds only the random first episode; train at least one planner "
-                             f"episode")
-        gate.on_model_update(model, planned)
-        return gate
-
-    return factory
+    return lambda value: pretrained_gate((name, {**params, threshold: value}), checkpoint)
 
 
 @torch.no_grad()
@@ -377,9 +304,10 @@ def calibrate_job(job: Mapping[str, Any]) -> dict:
     torch.set_num_threads(1)
     spec, target, episodes = job["spec"], float(job["target"]), int(job["episodes"])
     overrides = dict(job.get("planner") or {})
-    task, preset, model, buffer = load_pretrained(job["checkpoint"])
-    planner = make_planner(task, model, preset, **overrides)
-    factory = _gate_factory(spec, model, buffer[preset.task_horizon:], str(job["checkpoint"]))
+    loaded = pretrained(job["checkpoint"])
+    task, preset = loaded.task, loaded.preset
+    planner = make_planner(task, loaded.model, preset, **overrides)
+    factory = _gate_factory(spec, str(job["checkpoint"]))
     name, params = _calibration_spec(spec)
     cls = GATES[name]
 
@@ -480,37 +408,6 @@ def write_calibration(records: Sequence[Mapping], out: str | os.PathLike) -> Cal
     return CalibrationTable(records, out)
 
 
-def _add_job_keys(log: Path) -> int:
-    """Gives the records of a log written before the sweep runner their ``job_key``; how many it keyed.
-
-    Such a log (``examples/calibrate.py`` before issue #11) holds the same
-    records without the key, so the runner would run their jobs again. The
-    file is rewritten atomically, keyed records first as they were.
-    """
-    records = read_jsonl(log, what="calibration log")
-    old = [i for i, r in enumerate(records) if isinstance(r, dict) and KEY_FIELD not in r
-           and all(f in r for f in CALIBRATION_KEY)]
-    if not old:
-        return 0
-    for i in old:
-        records[i] = {KEY_FIELD: job_key(records[i], CALIBRATION_KEY), **records[i]}
-    tmp = log.with_name(log.name + ".tmp")
-    with open(tmp, "w") as f:
-        f.writelines(json.dumps(r) + "\n" for r in records)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, log)
-    return len(old)
-
-
-def _check_planner(log: Path, planner: dict) -> None:
-    """Refuses to add to a log whose records were calibrated with another planner."""
-    for r in read_jsonl(log, what="calibration log"):
-        if dict(r.get("planner") or {}) != planner:
-            raise ValueError(f"{log} holds calibrations with planner overrides {r.get('planner') or {}} "
-                             f"({r.get('spec')!r} at {r.get('target')}), not {planner}; use another out folder")
-
-
 def _positive_int(name: str, value) -> int:
     if isinstance(value, bool) or not isinstance(value, int) or value < 1:
         raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
@@ -530,9 +427,7 @@ def _calibration_jobs(checkpoint: str, gates: Sequence[str], targets: Sequence[f
     for spec in gates:
         name, params = _calibration_spec(spec)
         make_gate((name, {**params, GATES[name].threshold_name: GATES[name].initial_threshold}))
-    unknown = sorted(set(planner) - set(PLANNER_FIELDS))
-    if unknown:
-        raise ValueError(f"planner: unknown field(s) {unknown}; accepted: {', '.join(PLANNER_FIELDS)}")
+    check_planner(planner)
     sizes = {"episodes": episodes, "iterations": iterations, "check_episodes": check_episodes}
     for name, value in sizes.items():
         _positive_int(name, value)
@@ -550,7 +445,7 @@ def calibrate_gates(checkpoint: str | os.PathLike, gates: Sequence[str], targets
     :data:`CALIBRATION_KEY`): a rerun skips the pairs there, so an
     interrupted call resumes, and one with more gates or targets adds only
     those. A log written before the sweep runner (records without
-    ``job_key``) is keyed in place first and resumes the same way. Then
+    ``job_key``) resumes the same way, its records keyed by spec and target. Then
     ``calibration.json`` and ``calibration.md`` are written over every
     record of the log.
 
@@ -587,11 +482,9 @@ def calibrate_gates(checkpoint: str | os.PathLike, gates: Sequence[str], targets
     planner = dict(planner or {})
     jobs = _calibration_jobs(str(checkpoint), gates, targets, episodes, iterations, check_episodes, planner,
                              runner.progress)
-    _, preset, _, _ = load_pretrained(checkpoint)
-    preset.replace(**planner)
+    pretrained(checkpoint).preset.replace(**planner)
     log = Path(out) / "calibration.jsonl"
-    _add_job_keys(log)
-    _check_planner(log, planner)
+    check_log_planner(log, planner)
 
     def summary(job, r):
         from tqdm.auto import tqdm

@@ -41,11 +41,9 @@ Example (``planner`` overrides the checkpoint preset's planner sizes)::
 from __future__ import annotations
 
 import csv
-import json
 import math
 import os
 import time
-import warnings
 from collections import defaultdict
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -59,22 +57,18 @@ from .. import keys as K
 from ..analysis import EXP1_COLUMNS, exp1_row, prediction_errors, skip_runs
 from ..factory import make_planner
 from ..gated import GatedPlanner
-from ..gates import GATES, ReplanGate, gate_label, make_gate, parse_gate_spec
-from ..io import read_jsonl
-from ..tasks import Preset, Task, make_env
-from ..training import load_pretrained
+from ..gates import GATES, gate_label, make_gate, parse_gate_spec
+from ..tasks import make_env
+from .options import check_log_planner, check_planner
 from .paper import PAPER, PAPER_COLUMNS, SWEEPS
-from .sweep import KEY_FIELD, SweepRunner, job_key
+from .pretrained import pretrained, pretrained_gate
+from .sweep import SweepRunner
 
 __all__ = [
-    "EPISODE_KEY", "PLANNER_FIELDS", "TABLE_COLUMNS", "Exp1Result", "Pretrained", "check_planner",
-    "episode_jobs", "gate_family", "parse_planner", "plan_ages", "plot_gate_scores",
-    "plot_reward_vs_replanning", "plot_trajectory_quality", "pretrained", "pretrained_gate", "run_episode",
-    "run_exp1", "table_rows", "write_figures", "write_table",
+    "EPISODE_KEY", "TABLE_COLUMNS", "Exp1Result", "episode_jobs", "gate_family", "plan_ages", "plot_gate_scores",
+    "plot_reward_vs_replanning", "plot_trajectory_quality", "run_episode", "run_exp1", "table_rows",
+    "write_figures", "write_table",
 ]
-
-PLANNER_FIELDS = ("plan_horizon", "population", "elites", "iterations", "alpha", "particles")
-"""The preset fields that ``planner`` overrides may change."""
 
 EPISODE_KEY = ("spec", "seed")
 """The job fields that identify an episode in ``episodes.jsonl``."""
@@ -83,116 +77,6 @@ TABLE_COLUMNS = ("Method", "seeds", *EXP1_COLUMNS, *PAPER_COLUMNS)
 """The columns of ``table.csv`` and ``table.md``."""
 
 ENV_SEED_OFFSET = 10_000
-
-
-def check_planner(planner: Mapping[str, Any] | None) -> dict:
-    """``planner`` as a dict of planner-size overrides, its fields checked against :data:`PLANNER_FIELDS`.
-
-    Raises:
-        ValueError: a field that is not a planner size.
-        TypeError: a value that is not a number.
-
-    Examples:
-        >>> check_planner({"population": 400, "alpha": 0.1})
-        {'population': 400, 'alpha': 0.1}
-        >>> check_planner({"hidden": 3})  # doctest: +ELLIPSIS
-        Traceback (most recent call last):
-        ...
-        ValueError: unknown planner field(s) ['hidden']; known: plan_horizon, population, elites, ...
-    """
-    planner = dict(planner or {})
-    unknown = sorted(set(planner) - set(PLANNER_FIELDS))
-    if unknown:
-        raise ValueError(f"unknown planner field(s) {unknown}; known: {', '.join(PLANNER_FIELDS)}")
-    for key, value in planner.items():
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise TypeError(f"planner field {key!r} must be a number, got {value!r}")
-    return planner
-
-
-def parse_planner(settings: str | Sequence[str] | None) -> dict:
-    """Planner overrides from ``key=value`` texts, one per item or comma-separated.
-
-    Raises:
-        ValueError: an item that is not ``key=value``, a key given twice,
-            a value that is not a number, or a field that is not a planner
-            size (:func:`check_planner`).
-
-    Examples:
-        >>> parse_planner(["population=400", "alpha=0.1"])
-        {'population': 400, 'alpha': 0.1}
-        >>> parse_planner("population=200,elites=20") == parse_planner(["population=200", "elites=20"])
-        True
-        >>> parse_planner(None)
-        {}
-    """
-    if not settings:
-        return {}
-    items = [settings] if isinstance(settings, str) else list(settings)
-    out: dict[str, int | float] = {}
-    for item in (part.strip() for text in items for part in text.split(",")):
-        if not item:
-            continue
-        key, eq, text = (s.strip() for s in item.partition("="))
-        if not eq or not key:
-            raise ValueError(f"planner setting {item!r}: expected key=value, e.g. population=400")
-        if key in out:
-            raise ValueError(f"planner setting {key!r} is given twice")
-        out[key] = _number(key, text)
-    return check_planner(out)
-
-
-def _number(key: str, text: str) -> int | float:
-    for cast in (int, float):
-        try:
-            return cast(text)
-        except ValueError:
-            pass
-    raise ValueError(f"planner setting {key}={text!r}: the value must be a number")
-
-
-@dataclass(frozen=True)
-class Pretrained:
-    """A checkpoint's task, preset, model (eval mode) and replay buffer.
-
-    As :func:`~torchrl_aui.training.load_pretrained` reads them.
-    """
-
-    task: Task
-    preset: Preset
-    model: Any
-    buffer: TensorDictBase
-
-    @property
-    def planned(self) -> TensorDictBase:
-        """The transitions the planner collected: the buffer without its first (random) episode."""
-        return self.buffer[self.preset.task_horizon:]
-
-
-_LOADED: dict[str, Pretrained] = {}
-
-
-def pretrained(checkpoint: str | os.PathLike) -> Pretrained:
-    """The checkpoint's :class:`Pretrained`, loaded once per process (the last checkpoint asked for is kept)."""
-    path = os.fspath(checkpoint)
-    if path not in _LOADED:
-        _LOADED.clear()
-        _LOADED[path] = Pretrained(*load_pretrained(path))
-    return _LOADED[path]
-
-
-def pretrained_gate(spec: str | tuple[str, dict], checkpoint: str | os.PathLike) -> ReplanGate:
-    """``make_gate(spec)`` after it learnt from the checkpoint's model.
-
-    That is ``gate.on_model_update(model, data)`` with ``data``
-    :attr:`Pretrained.planned`, the planner-collected part of the model's
-    training data (FSA's step-0 errors; a no-op for a gate that does not
-    learn from the model).
-    """
-    loaded = pretrained(checkpoint)
-    gate = make_gate(spec)
-    gate.on_model_update(loaded.model, loaded.planned)
-    return gate
 
 
 def run_episode(job: Mapping[str, Any]) -> dict:
@@ -283,25 +167,6 @@ def _check_sweep(gates: Sequence[str], seeds: Iterable[int]) -> list[int]:
     return seeds
 
 
-def _canonical(planner: Mapping) -> str:
-    return json.dumps(dict(planner), sort_keys=True)
-
-
-def _unkeyed_records(log: Path, planner: dict) -> dict[str, dict]:
-    """The log's records written by the earlier script (no ``job_key``), by job key; refuses another planner config."""
-    records = read_jsonl(log, what="sweep log")
-    other = {_canonical(r.get("planner") or {}) for r in records if isinstance(r, dict)} - {_canonical(planner)}
-    if other:
-        raise ValueError(f"{log} holds episodes of another planner config ({', '.join(sorted(other))}) than "
-                         f"{_canonical(planner)}; write these episodes to another out folder")
-    unkeyed = {}
-    for record in records:
-        if isinstance(record, dict) and KEY_FIELD not in record and all(k in record for k in EPISODE_KEY):
-            key = job_key(record, EPISODE_KEY)
-            unkeyed.setdefault(key, {KEY_FIELD: key, **record})
-    return unkeyed
-
-
 def _report(job: dict, record: dict) -> None:
     tqdm.write(f"{record['label']} seed {record['seed']}: reward {record['reward']:.1f}, "
                f"{record['replans']} replans")
@@ -309,15 +174,9 @@ def _report(job: dict, record: dict) -> None:
 
 def _run_jobs(jobs: list[dict], log: Path, planner: dict, runner: SweepRunner) -> list[dict]:
     """The jobs' records in job order: those of the log, and the missing ones run by ``runner``."""
-    old = _unkeyed_records(log, planner)
-    todo = [job for job in jobs if job_key(job, EPISODE_KEY) not in old]
-    with warnings.catch_warnings():
-        if old:  # SweepRunner warns that it does not count them; here they do count
-            warnings.filterwarnings("ignore", message=f".*without a {KEY_FIELD!r} field")
-        new = runner.run(run_episode, todo, log, key=EPISODE_KEY, desc="exp1 episodes",
-                         on_result=_report if runner.progress else None)
-    done = {**old, **{record[KEY_FIELD]: record for record in new}}
-    return [done[job_key(job, EPISODE_KEY)] for job in jobs]
+    check_log_planner(log, planner)
+    return runner.run(run_episode, jobs, log, key=EPISODE_KEY, desc="exp1 episodes",
+                      on_result=_report if runner.progress else None)
 
 
 @dataclass

@@ -54,6 +54,7 @@ from __future__ import annotations
 import argparse
 import concurrent.futures as cf
 import contextlib
+import importlib
 import json
 import multiprocessing
 import os
@@ -165,17 +166,26 @@ def _job_keys(jobs: Sequence[Job], key: KeySpec) -> list[str]:
     return keys
 
 
-def _finished(log: Path) -> dict[str, dict]:
-    """The records of ``log`` by job key (the first of each key)."""
+def _finished(log: Path, key: KeySpec) -> dict[str, dict]:
+    """The records of ``log`` by job key (the first of each key).
+
+    A record without ``"job_key"`` (written before the experiment ran on this
+    runner) counts as finished when ``key`` is a list of fields that it holds
+    all of; it is keyed by them, and returned with its key added.
+    """
     finished, unkeyed = {}, 0
+    by_fields = key is not None and not callable(key)
     for record in read_jsonl(log, what="sweep log"):
         if isinstance(record, dict) and isinstance(record.get(KEY_FIELD), str):
             finished.setdefault(record[KEY_FIELD], record)
+        elif by_fields and isinstance(record, dict) and all(name in record for name in key):
+            k = job_key(record, key)
+            finished.setdefault(k, {KEY_FIELD: k, **record})
         else:
             unkeyed += 1
     if unkeyed:
-        warnings.warn(f"sweep log {log}: {unkeyed} record(s) without a {KEY_FIELD!r} field; they stay in "
-                      f"the file but do not count as finished jobs", stacklevel=3)
+        warnings.warn(f"sweep log {log}: {unkeyed} record(s) without a {KEY_FIELD!r} field (or the key fields); "
+                      f"they stay in the file but do not count as finished jobs", stacklevel=3)
     return finished
 
 
@@ -192,9 +202,14 @@ def _record(key: str, result: Any) -> dict:
         raise TypeError(f"job {key} returned a result that is not JSON-serialisable ({err})") from None
 
 
-def _call(fn: JobFn, job: dict) -> tuple[bool, Any]:
-    """Runs one job on a worker: ``(True, result)``, or ``(False, (summary, traceback text))``."""
+def _call(fn: JobFn, job: dict, imports: Sequence[str] = ()) -> tuple[bool, Any]:
+    """Runs one job on a worker: ``(True, result)``, or ``(False, (summary, traceback text))``.
+
+    ``imports`` are imported first (a no-op once they are), for what they register.
+    """
     try:
+        for module in imports:
+            importlib.import_module(module)
         return True, fn(job)
     except Exception as err:
         return False, (f"{type(err).__name__}: {err}", traceback.format_exc())
@@ -231,7 +246,8 @@ def _in_process(fn: JobFn, todo: Iterable[tuple[int, dict]], stop: list) -> Iter
             yield index, False, err
 
 
-def _process_pool(fn: JobFn, todo: list[tuple[int, dict]], workers: int, stop: list) -> Iterator[_Outcome]:
+def _process_pool(fn: JobFn, todo: list[tuple[int, dict]], workers: int, stop: list,
+                  imports: Sequence[str]) -> Iterator[_Outcome]:
     """The jobs on a pool of ``workers`` spawned processes."""
     def wait_one(pending):
         done, _ = cf.wait(pending, return_when=cf.FIRST_COMPLETED)
@@ -246,7 +262,7 @@ def _process_pool(fn: JobFn, todo: list[tuple[int, dict]], workers: int, stop: l
     context = multiprocessing.get_context("spawn")
     pool = cf.ProcessPoolExecutor(max_workers=min(workers, len(todo)), mp_context=context)
     try:
-        yield from _schedule(lambda item: pool.submit(_call, fn, item[1]), wait_one, todo, workers, stop)
+        yield from _schedule(lambda item: pool.submit(_call, fn, item[1], imports), wait_one, todo, workers, stop)
     finally:
         pool.shutdown(wait=True, cancel_futures=True)
 
@@ -274,7 +290,7 @@ def _start_ray(ray, workers: int, address: str | None, init_kwargs: Mapping[str,
 
 
 def _ray_tasks(fn: JobFn, todo: list[tuple[int, dict]], workers: int, stop: list, address: str | None,
-               init_kwargs: Mapping[str, Any] | None) -> Iterator[_Outcome]:
+               init_kwargs: Mapping[str, Any] | None, imports: Sequence[str]) -> Iterator[_Outcome]:
     """The jobs as Ray tasks of one CPU each, at most ``workers`` at a time."""
     ray = _import_ray()
     started = _start_ray(ray, workers, address, init_kwargs)
@@ -289,7 +305,7 @@ def _ray_tasks(fn: JobFn, todo: list[tuple[int, dict]], workers: int, stop: list
     try:
         remote = ray.remote(num_cpus=1)(_call)
         fn_ref = ray.put(fn)
-        yield from _schedule(lambda item: remote.remote(fn_ref, item[1]), wait_one, todo, workers, stop)
+        yield from _schedule(lambda item: remote.remote(fn_ref, item[1], imports), wait_one, todo, workers, stop)
     finally:
         if started:
             ray.shutdown()
@@ -320,6 +336,11 @@ class SweepRunner:
             ``"ray://head:10001"``); ``None`` starts a local instance.
         progress: show a tqdm progress bar.
         ray_init: further keyword arguments of ``ray.init`` (``runtime_env``, ...).
+        imports: modules imported in this process and on every worker before
+            its jobs, for what they register: a task
+            (:func:`~torchrl_aui.tasks.register_task`) or a gate
+            (:func:`~torchrl_aui.gates.register_gate`) that the jobs name. On
+            a cluster they must be importable on every node.
 
     Raises:
         ValueError: an unknown backend, ``workers`` not an integer >= 1, or an
@@ -339,6 +360,7 @@ class SweepRunner:
     address: str | None = None
     progress: bool = False
     ray_init: Mapping[str, Any] | None = None
+    imports: tuple[str, ...] = ()
 
     def __post_init__(self):
         if self.backend not in BACKENDS:
@@ -350,22 +372,31 @@ class SweepRunner:
             raise ValueError(f"address {self.address!r} is for the 'ray' backend, not {self.backend!r}")
         if self.ray_init is not None and not isinstance(self.ray_init, Mapping):
             raise TypeError(f"ray_init must be a dict of ray.init arguments, got {self.ray_init!r}")
+        if isinstance(self.imports, str) or not all(isinstance(m, str) for m in self.imports):
+            raise TypeError(f"imports must be a list of module names, got {self.imports!r}")
+        object.__setattr__(self, "imports", tuple(self.imports))
+        for module in self.imports:  # here too: the driver checks the specs that these modules register
+            importlib.import_module(module)
 
     @staticmethod
     def add_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
-        """Adds ``--backend``, ``--workers`` and ``--address`` to a command's parser."""
+        """Adds ``--backend``, ``--workers``, ``--address`` and ``--import`` to a command's parser."""
         parser.add_argument("--backend", choices=BACKENDS, default="local",
                             help="where the jobs run: local processes, or Ray (pip install -e \".[ray]\")")
         parser.add_argument("--workers", type=int, default=1, help="jobs run at once (default 1)")
         parser.add_argument("--address", default=None,
                             help="with --backend ray: an existing cluster's address, e.g. auto; "
                                  "default: a local Ray instance with --workers CPUs")
+        parser.add_argument("--import", nargs="+", action="extend", default=[], dest="imports", metavar="MODULE",
+                            help="modules to import first, here and on every worker: ones that register "
+                                 "your own tasks or gates")
         return parser
 
     @classmethod
     def from_args(cls, args: argparse.Namespace, *, progress: bool = True) -> "SweepRunner":
         """The runner that the flags of :meth:`add_arguments` describe."""
-        return cls(backend=args.backend, workers=args.workers, address=args.address, progress=progress)
+        return cls(backend=args.backend, workers=args.workers, address=args.address, progress=progress,
+                   imports=tuple(getattr(args, "imports", ()) or ()))
 
     def run(self, fn: JobFn, jobs: Iterable[Job], log: str | os.PathLike, *, key: KeySpec = None,
             on_result: Callable[[dict, dict], Any] | None = None, desc: str = "sweep") -> list[dict]:
@@ -399,7 +430,7 @@ class SweepRunner:
         jobs = [dict(job) if isinstance(job, Mapping) else job for job in jobs]
         keys = _job_keys(jobs, key)
         log = Path(log)
-        finished = _finished(log)
+        finished = _finished(log, key)
         todo = [(i, job) for i, (job, k) in enumerate(zip(jobs, keys)) if k not in finished]
         if todo:
             self._check_fn(fn)
@@ -438,8 +469,8 @@ class SweepRunner:
         if not todo or (self.backend == "local" and self.workers == 1):
             return _in_process(fn, todo, stop)
         if self.backend == "ray":
-            return _ray_tasks(fn, todo, self.workers, stop, self.address, self.ray_init)
-        return _process_pool(fn, todo, self.workers, stop)
+            return _ray_tasks(fn, todo, self.workers, stop, self.address, self.ray_init, self.imports)
+        return _process_pool(fn, todo, self.workers, stop, self.imports)
 
 
 def run_sweep(fn: JobFn, jobs: Iterable[Job], log: str | os.PathLike, *, backend: str = "local",

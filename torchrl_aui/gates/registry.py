@@ -19,7 +19,7 @@ from .fut import FUT
 from .n_skip import NSkip
 from .return_gap import ReturnGap
 
-__all__ = ["GATES", "register_gate", "make_gate", "parse_gate_spec", "gate_label", "describe_gate"]
+__all__ = ["GATES", "register_gate", "make_gate", "parse_gate_spec", "parse_value", "gate_label", "describe_gate"]
 
 _NUMERIC = {"int": "an integer", "float": "a number"}
 
@@ -35,7 +35,13 @@ def register_gate(name: str, cls: type[ReplanGate]) -> type[ReplanGate]:
     return cls
 
 
-def _value(text: str):
+def parse_value(text: str):
+    """A spec value: an integer, else a float, else the text; ``true``/``false`` are booleans.
+
+    Examples:
+        >>> parse_value("3"), parse_value("0.5"), parse_value("True"), parse_value("model")
+        (3, 0.5, True, 'model')
+    """
     words = {"true": True, "false": False}
     if text.lower() in words:
         return words[text.lower()]
@@ -70,7 +76,7 @@ def parse_gate_spec(spec: str) -> tuple[str, dict]:
             raise ValueError(f"gate spec {spec!r}: expected param=value, got {item!r}")
         if key in params:
             raise ValueError(f"gate spec {spec!r}: parameter {key!r} is given twice")
-        params[key] = _value(val.strip())
+        params[key] = parse_value(val.strip())
     return name, params
 
 

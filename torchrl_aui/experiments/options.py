@@ -1,0 +1,117 @@
+"""What every experiment's command line and jobs share: planner-size overrides and the ``--set`` syntax."""
+from __future__ import annotations
+
+import json
+import os
+from typing import Any, Iterable, Mapping, Sequence
+
+from ..gates.registry import parse_value
+from ..io import read_jsonl
+
+__all__ = ["PLANNER_FIELDS", "check_planner", "parse_planner", "parse_overrides", "check_log_planner"]
+
+PLANNER_FIELDS = ("plan_horizon", "population", "elites", "iterations", "alpha", "particles")
+"""The preset fields that ``planner`` overrides may change."""
+
+
+def _value(text: str):
+    return None if text.lower() == "none" else parse_value(text)
+
+
+def parse_overrides(items: str | Iterable[str] | None, accepted: Sequence[str] | None = None, *,
+                    what: str = "--set") -> dict:
+    """``["population=50", "alpha=0.2"]`` -> ``{"population": 50, "alpha": 0.2}``: the ``--set`` flags of a command.
+
+    Settings are ``key=value`` texts, one per item or comma-separated in one
+    (``population=50,alpha=0.2``). A value is read as an integer, then a
+    float, then ``true``/``false``/``none``, else kept as text; a
+    comma-separated part without ``=`` continues the value before it, which
+    becomes a tuple (``weight_decays=0,0,0``).
+
+    Args:
+        items: the texts (``None`` or empty: no overrides).
+        accepted: the field names allowed; ``None`` allows any.
+        what: how the error messages name the flag.
+
+    Raises:
+        ValueError: a setting that is not ``key=value``, a key given twice,
+            or one not in ``accepted``.
+
+    Examples:
+        >>> parse_overrides(["population=50", "alpha=0.2,weight_decays=0,0.5"])
+        {'population': 50, 'alpha': 0.2, 'weight_decays': (0, 0.5)}
+        >>> parse_overrides(["hidden=3"], accepted=("population", "particles"))
+        Traceback (most recent call last):
+        ...
+        ValueError: --set: unknown field 'hidden'; accepted: population, particles
+    """
+    values: dict[str, list] = {}
+    key = None
+    for part in (p.strip() for text in ([items] if isinstance(items, str) else items or ()) for p in text.split(",")):
+        if not part:
+            continue
+        name, eq, text = (t.strip() for t in part.partition("="))
+        if not eq:
+            if key is None:
+                raise ValueError(f"{what}: expected key=value, got {part!r}")
+            values[key].append(_value(part))
+            continue
+        if not name or not text:
+            raise ValueError(f"{what}: expected key=value, got {part!r}")
+        if name in values:
+            raise ValueError(f"{what}: {name!r} is given twice")
+        if accepted is not None and name not in accepted:
+            raise ValueError(f"{what}: unknown field {name!r}; accepted: {', '.join(accepted)}")
+        key, values[name] = name, [_value(text)]
+    return {k: v[0] if len(v) == 1 else tuple(v) for k, v in values.items()}
+
+
+def check_planner(planner: Mapping[str, Any] | None) -> dict:
+    """``planner`` as a dict of planner-size overrides, its fields checked against :data:`PLANNER_FIELDS`.
+
+    Raises:
+        ValueError: a field that is not a planner size, or a value that is
+            not a number.
+
+    Examples:
+        >>> check_planner({"population": 400, "alpha": 0.1})
+        {'population': 400, 'alpha': 0.1}
+        >>> check_planner({"hidden": 3})  # doctest: +ELLIPSIS
+        Traceback (most recent call last):
+        ...
+        ValueError: unknown planner field(s) ['hidden']; known: plan_horizon, population, elites, ...
+    """
+    planner = dict(planner or {})
+    unknown = sorted(set(planner) - set(PLANNER_FIELDS))
+    if unknown:
+        raise ValueError(f"unknown planner field(s) {unknown}; known: {', '.join(PLANNER_FIELDS)}")
+    for key, value in planner.items():
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ValueError(f"planner field {key!r} must be a number, got {value!r}")
+    return planner
+
+
+def parse_planner(settings: str | Sequence[str] | None) -> dict:
+    """Planner-size overrides from ``key=value`` texts (:func:`parse_overrides`, then :func:`check_planner`).
+
+    Examples:
+        >>> parse_planner("population=200,elites=20") == parse_planner(["population=200", "elites=20"])
+        True
+        >>> parse_planner(None)
+        {}
+    """
+    return check_planner(parse_overrides(settings, what="planner"))
+
+
+def _canonical(planner: Mapping) -> str:
+    return json.dumps(dict(planner), sort_keys=True)
+
+
+def check_log_planner(log: str | os.PathLike, planner: Mapping[str, Any]) -> None:
+    """Refuses a sweep log whose records were made with other planner overrides (a folder holds one planner's)."""
+    records = read_jsonl(log, what="sweep log")
+    planner = dict(planner)
+    other = {_canonical(r.get("planner") or {}) for r in records if isinstance(r, dict)} - {_canonical(planner)}
+    if other:
+        raise ValueError(f"{log} holds records of another planner config ({', '.join(sorted(other))}) than "
+                         f"{_canonical(planner)}; use another out folder")
