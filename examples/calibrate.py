@@ -1,6 +1,6 @@
 """Pick a gate's threshold for a target replanning rate, then check it on fresh episodes.
 
-    python examples/calibrate.py --checkpoint runs/learning_cartpole/seed0/checkpoint.pt \
+    python examples/calibrate.py --checkpoint runs/pets_cartpole/seed0/checkpoint.pt \
         --gates fut:lookahead=1 bicho:lookahead=10 fsa --targets 0.5 0.25 0.1 \
         --out docs/results/calibration_cartpole --workers 2
 
@@ -24,27 +24,16 @@ from __future__ import annotations
 
 import argparse
 
+from torchrl_aui.cli import calibrate_arguments
 from torchrl_aui.experiments import PLANNER_FIELDS, SweepRunner, calibrate_gates, parse_overrides
 
 
 def main(argv=None):
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--checkpoint", required=True, help="a checkpoint of examples/train.py")
-    p.add_argument("--gates", nargs="+", default=["fut:lookahead=1", "bicho:lookahead=10"],
-                   help="gate specs without their threshold (default: %(default)s)")
-    p.add_argument("--targets", type=float, nargs="+", default=[0.5, 0.25, 0.1], help="replanning rates")
-    p.add_argument("--episodes", type=int, default=6, help="calibration episodes per threshold tried (default 6)")
-    p.add_argument("--iterations", type=int, default=8, help="thresholds tried at most (default 8)")
-    p.add_argument("--check-episodes", type=int, default=10, metavar="N",
-                   help="episodes of the chosen threshold, seeds 1000..1000+N-1 (default 10)")
-    p.add_argument("--set", nargs="+", action="extend", default=[], metavar="KEY=VALUE",
-                   help=f"planner sizes: {', '.join(PLANNER_FIELDS)}")
-    p.add_argument("--out", default="runs/calibration")
-    SweepRunner.add_arguments(p)
-    args = p.parse_args(argv)
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    args = calibrate_arguments(parser).parse_args(argv)
     table = calibrate_gates(args.checkpoint, args.gates, args.targets, out=args.out, episodes=args.episodes,
                             iterations=args.iterations, check_episodes=args.check_episodes,
-                            planner=parse_overrides(args.set, PLANNER_FIELDS), runner=SweepRunner.from_args(args))
+                            planner=parse_overrides(args.sets, PLANNER_FIELDS), runner=SweepRunner.from_args(args))
     print(table.markdown(), end="")
 
 

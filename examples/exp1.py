@@ -4,7 +4,7 @@ Runs one episode per (gate spec, seed) on the model of a checkpoint written
 by the online trainer and writes the appendix table (table.csv, table.md) and
 the figures to --out, through torchrl_aui.experiments.run_exp1:
 
-    python examples/exp1.py --checkpoint runs/learning_cartpole/seed0/checkpoint.pt \\
+    python examples/exp1.py --checkpoint runs/pets_cartpole/seed0/checkpoint.pt \\
         --out runs/exp1_cartpole --seeds 0 1 2 --gates baseline nskip:n=3 fsa:c=0.9 fut:beta=4,lookahead=1 \\
         --set population=200 elites=20 iterations=5 particles=10 --workers 2
 
@@ -15,22 +15,14 @@ from __future__ import annotations
 
 import argparse
 
-from torchrl_aui.experiments import PLANNER_FIELDS, SweepRunner, parse_planner, run_exp1
+from torchrl_aui.cli import exp1_arguments
+from torchrl_aui.experiments import PLANNER_FIELDS, SweepRunner, parse_overrides, run_exp1
 
 
 def main(argv=None):
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--checkpoint", required=True, help="a checkpoint of examples/train.py")
-    p.add_argument("--gates", nargs="+", default=None,
-                   help="gate specs (default: the task's sweep, torchrl_aui.experiments.SWEEPS)")
-    p.add_argument("--seeds", type=int, nargs="+", default=list(range(10)),
-                   help="episode seeds (env seed 10000 + seed; default 0 .. 9)")
-    p.add_argument("--set", nargs="+", action="extend", default=[], metavar="KEY=VALUE", dest="planner",
-                   help=f"planner sizes replacing the checkpoint preset's; keys: {', '.join(PLANNER_FIELDS)}")
-    p.add_argument("--out", default="runs/exp1", help="folder of episodes.jsonl, the tables and the figures")
-    SweepRunner.add_arguments(p)
-    args = p.parse_args(argv)
-    result = run_exp1(args.checkpoint, args.gates, args.seeds, out=args.out, planner=parse_planner(args.planner),
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    args = exp1_arguments(parser).parse_args(argv)
+    result = run_exp1(args.checkpoint, args.gates, args.seeds, out=args.out, planner=parse_overrides(args.sets, PLANNER_FIELDS),
                       runner=SweepRunner.from_args(args))
     print(next(path for path in result.paths if path.name == "table.md").read_text())
     return result

@@ -21,24 +21,15 @@ from __future__ import annotations
 
 import argparse
 
-from torchrl_aui.experiments import DEFAULT_GATES, SweepRunner, parse_overrides, run_exp2
+from torchrl_aui.cli import PRESET_FIELDS, exp2_arguments
+from torchrl_aui.experiments import SweepRunner, parse_overrides, run_exp2
 
 
 def main(argv=None):
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--task", default="pets_cartpole")
-    p.add_argument("--preset", default="cpu")
-    p.add_argument("--episodes", type=int, default=15, help="planner episodes per run (default 15)")
-    p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2], help="run seeds (default 0 1 2)")
-    p.add_argument("--gates", nargs="+", default=list(DEFAULT_GATES),
-                   help="gate specs; 'baseline' is PETS (default: %(default)s)")
-    p.add_argument("--set", nargs="+", action="extend", default=[], metavar="KEY=VALUE",
-                   help="preset fields to replace, e.g. epochs=2")
-    p.add_argument("--out", default="runs/exp2")
-    SweepRunner.add_arguments(p)
-    args = p.parse_args(argv)
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    args = exp2_arguments(parser).parse_args(argv)
     result = run_exp2(args.task, args.gates, args.seeds, preset=args.preset, episodes=args.episodes, out=args.out,
-                      overrides=parse_overrides(args.set), runner=SweepRunner.from_args(args))
+                      overrides=parse_overrides(args.sets, PRESET_FIELDS), runner=SweepRunner.from_args(args))
     print(f"done; report with: python examples/exp2_report.py --runs {result.out}")
 
 

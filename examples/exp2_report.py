@@ -16,15 +16,13 @@ import argparse
 import sys
 
 from torchrl_aui.analysis import MissingRunsError
+from torchrl_aui.cli import report_arguments
 from torchrl_aui.experiments import exp2_report
 
 
 def main(argv=None):
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--runs", required=True, help="the --out folder of examples/exp2.py")
-    p.add_argument("--out", default=None, help="default: <runs>/report")
-    p.add_argument("--baseline", default="Baseline", help="the label the ratios are taken to (default Baseline)")
-    args = p.parse_args(argv)
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    args = report_arguments(parser).parse_args(argv)
     try:
         report = exp2_report(args.runs, args.out, baseline=args.baseline)
     except MissingRunsError as err:

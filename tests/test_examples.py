@@ -39,7 +39,7 @@ def test_exp1_sweep_tables_and_resume(checkpoint, tmp_path):
     assert len((tmp_path / "episodes.jsonl").read_text().splitlines()) == 8
     with pytest.raises(ValueError, match="another planner config"):
         exp1.main([*args, "--set", "population=12", "elites=3"])
-    with pytest.raises(ValueError, match="unknown planner field"):
+    with pytest.raises(ValueError, match="--set: unknown field 'hidden'"):
         exp1.main([*args, "--set", "hidden=3"])
     with pytest.raises(ValueError, match="no default sweep"):
         exp1.main(["--checkpoint", checkpoint, "--out", str(tmp_path / "default")])

@@ -19,7 +19,8 @@ LAYERS = {
     "gated": 5, "factory": 5,
     "training": 6,
     "experiments": 7,
-    "cli": 8, "__main__": 8,
+    "cli": 8,
+    "__main__": 9,
 }
 
 

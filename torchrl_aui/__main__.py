@@ -1,0 +1,4 @@
+"""``python -m torchrl_aui``: the ``torchrl-aui`` command."""
+from .cli import main
+
+main()
