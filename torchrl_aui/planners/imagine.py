@@ -111,15 +111,36 @@ def imagine(
     E = model.ensemble_size
     m = check_particles(particles, E)
     N, K, H, A = actions.shape
-    O = obs.shape[-1]
-    rows = N * K * m
     if noise_groups < 1 or N % noise_groups:
         raise ValueError(f"noise_groups ({noise_groups}) must divide the number of start states ({N})")
+    states, act, locs, vars_ = _rollout(model, obs, actions, m, noise_groups, stats)
+    r = reward_fn(states[:-1], act, states[1:]).reshape(H, E, N * K * m)
+    if termination_fn is not None:
+        done = termination_fn(states[:-1], act, states[1:]).reshape(H, E, N * K * m)
+        alive = torch.ones_like(done)
+        alive[1:] = ~done[:-1].to(torch.uint8).cummax(0).values.bool()
+        r = torch.where(alive, r, 0.0)  # what a particle imagines after it ended, NaN included, does not count
+    out, keep = _returns(r.sum(0).view(E, N, K, m))
+    if stats:
+        _add_distributions(out, locs.view(E, H, N, K, m, -1), vars_.view(E, H, N, K, m, -1),
+                           r.transpose(0, 1).contiguous().view(E, H, N, K, m), keep)
+    return out
+
+
+def _rollout(model: ProbabilisticEnsemble, obs: torch.Tensor, actions: torch.Tensor, m: int, noise_groups: int,
+             stats: bool):
+    """The TS-inf particle states ``[H + 1, E, rows, O]``, the actions ``[H, E, rows, A]`` and, with
+    ``stats``, the predicted means and variances ``[E, H, rows, O]`` (else ``None``)."""
+    E = model.ensemble_size
+    N, K, H, A = actions.shape
+    O = obs.shape[-1]
+    rows = N * K * m
     # states[t, e, (n, k, j)] is particle j * E + e of candidate k of start n at step t
     states = obs.new_empty(H + 1, E, rows, O)
     states[0].view(E, N, K, m, O).copy_(obs.view(1, N, 1, 1, O).expand(E, N, K, m, O))
     act = actions.permute(2, 0, 1, 3).reshape(H, 1, N, K, 1, A)
     act = act.expand(H, E, N, K, m, A).reshape(H, E, rows, A)
+    locs = vars_ = None
     if stats:
         locs = obs.new_empty(E, H, rows, O)
         vars_ = obs.new_empty(E, H, rows, O)
@@ -142,57 +163,54 @@ def imagine(
         if stats:
             locs[:, t].view_as(nxt).copy_(loc)
             vars_[:, t].view_as(nxt).copy_(var)
-    r = reward_fn(states[:-1], act, states[1:]).reshape(H, E, rows)
-    if termination_fn is not None:
-        done = termination_fn(states[:-1], act, states[1:]).reshape(H, E, rows)
-        alive = torch.ones_like(done)
-        alive[1:] = ~done[:-1].to(torch.uint8).cummax(0).values.bool()
-        r = torch.where(alive, r, 0.0)  # what a particle imagines after it ended, NaN included, does not count
-    total = r.sum(0).view(E, N, K, m)
+    return states, act, locs, vars_
+
+
+def _returns(total: torch.Tensor) -> tuple[Imagination, torch.Tensor | None]:
+    """Candidate returns from the particle returns ``total [E, N, K, m]``, leaving out non-finite particles.
+
+    Returns the :class:`Imagination` and the mask of finite particles (``None`` when all are).
+    """
+    E = total.shape[0]
     finite = torch.isfinite(total)
     num_bad_particles = finite.numel() - int(finite.sum())
     if not num_bad_particles:
-        returns = total.mean(dim=(0, 3))
-        out = Imagination(returns=returns, num_nonfinite=0,
-                          nonfinite_by_member=torch.zeros(E, dtype=torch.long, device=obs.device))
-        keep = None
+        return Imagination(returns=total.mean(dim=(0, 3)), num_nonfinite=0,
+                           nonfinite_by_member=torch.zeros(E, dtype=torch.long, device=total.device)), None
+    count = finite.sum(dim=(0, 3))
+    returns = total.masked_fill(~finite, 0.0).sum(dim=(0, 3)) / count
+    empty = count == 0
+    out = Imagination(returns=returns.masked_fill(empty, float("-inf")), num_nonfinite=int(empty.sum()),
+                      num_nonfinite_particles=num_bad_particles, nonfinite_by_member=(~finite).sum(dim=(1, 2, 3)))
+    return out, finite
+
+
+def _add_distributions(out: Imagination, loc: torch.Tensor, var: torch.Tensor, rew: torch.Tensor,
+                       keep: torch.Tensor | None) -> None:
+    """Sets the per-step state and reward distributions of ``out`` from ``loc``/``var`` ``[E, H, N, K, m, O]``
+    and ``rew`` ``[E, H, N, K, m]``, over the particles in ``keep`` (all when ``None``)."""
+    if keep is None:
+        mix_loc = loc.mean(dim=(0, 4))
+        model_var = var.mean(dim=(0, 4))
+        total_var = model_var + loc.var(dim=(0, 4), unbiased=False)
+        member_loc = loc.mean(dim=4)  # [E, H, N, K, O]
+        epistemic = member_loc.var(dim=0, unbiased=False)
+        reward_loc = rew.mean(dim=(0, 4))
+        reward_var = rew.var(dim=(0, 4), unbiased=False)
     else:
-        count = finite.sum(dim=(0, 3))
-        returns = total.masked_fill(~finite, 0.0).sum(dim=(0, 3)) / count
-        empty = count == 0
-        returns = returns.masked_fill(empty, float("-inf"))
-        out = Imagination(returns=returns, num_nonfinite=int(empty.sum()),
-                          num_nonfinite_particles=num_bad_particles,
-                          nonfinite_by_member=(~finite).sum(dim=(1, 2, 3)))
-        keep = finite
-    if stats:
-        loc = locs.view(E, H, N, K, m, O)
-        var = vars_.view(E, H, N, K, m, O)
-        rew = r.transpose(0, 1).contiguous().view(E, H, N, K, m)
-        if keep is None:
-            mix_loc = loc.mean(dim=(0, 4))
-            model_var = var.mean(dim=(0, 4))
-            total_var = model_var + loc.var(dim=(0, 4), unbiased=False)
-            member_loc = loc.mean(dim=4)  # [E, H, N, K, O]
-            epistemic = member_loc.var(dim=0, unbiased=False)
-            reward_loc = rew.mean(dim=(0, 4))
-            reward_var = rew.var(dim=(0, 4), unbiased=False)
-        else:
-            mix_loc, model_var, total_var, epistemic, reward_loc, reward_var = _finite_moments(
-                loc, var, rew, keep)
-        aleatoric = (total_var - epistemic).clamp_min(0.0)
+        mix_loc, model_var, total_var, epistemic, reward_loc, reward_var = _finite_moments(loc, var, rew, keep)
+    aleatoric = (total_var - epistemic).clamp_min(0.0)
 
-        def nk_first(x):  # [H, N, K, ...] -> [N, K, H, ...]
-            return x.movedim(0, 2)
+    def nk_first(x):  # [H, N, K, ...] -> [N, K, H, ...]
+        return x.movedim(0, 2)
 
-        out.obs_loc = nk_first(mix_loc)
-        out.obs_var = nk_first(total_var)
-        out.obs_epistemic = nk_first(epistemic)
-        out.obs_aleatoric = nk_first(aleatoric)
-        out.obs_model_var = nk_first(model_var)
-        out.reward_loc = nk_first(reward_loc)
-        out.reward_var = nk_first(reward_var)
-    return out
+    out.obs_loc = nk_first(mix_loc)
+    out.obs_var = nk_first(total_var)
+    out.obs_epistemic = nk_first(epistemic)
+    out.obs_aleatoric = nk_first(aleatoric)
+    out.obs_model_var = nk_first(model_var)
+    out.reward_loc = nk_first(reward_loc)
+    out.reward_var = nk_first(reward_var)
 
 
 def _finite_moments(loc, var, rew, keep):
