@@ -86,3 +86,28 @@ def test_the_checker_sees_function_level_and_relative_imports(tmp_path):
         assert _imports(module) == {"torchrl_aui.planners.cem", "torchrl_aui.gated"}
     finally:
         ROOT = saved
+
+
+def _gate_names() -> tuple[set[str], set[str]]:
+    from torchrl_aui.gates import GATES
+
+    classes = {cls.__name__ for cls in GATES.values()} | {"ProjectionGate", "KLProjectionGate"}
+    return classes, set(GATES) | {"baseline"}
+
+
+@pytest.mark.parametrize("path", [p for p in MODULES if _component(_module_name(p)) != "gates"],
+                         ids=lambda p: str(p.relative_to(ROOT)))
+def test_no_gate_is_special_cased_outside_the_gates_package(path):
+    """No ``isinstance`` of a concrete gate class, no dict keyed by gate names: ask the gate (``ReplanGate``)."""
+    classes, names = _gate_names()
+    found = []
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.Call) and getattr(node.func, "id", None) in ("isinstance", "issubclass"):
+            kinds = node.args[1].elts if isinstance(node.args[1], ast.Tuple) else [node.args[1]]
+            found += [f"line {node.lineno}: {node.func.id}(..., {k.id})" for k in kinds
+                      if isinstance(k, ast.Name) and k.id in classes]
+        elif isinstance(node, ast.Dict):
+            keys = {k.value for k in node.keys if isinstance(k, ast.Constant) and isinstance(k.value, str)}
+            if len(keys & names) >= 2:
+                found.append(f"line {node.lineno}: a dict keyed by gate names {sorted(keys & names)}")
+    assert not found, f"{path.relative_to(ROOT.parent)}: " + "; ".join(found)
