@@ -13,7 +13,7 @@ from torchrl_aui import make_env
 from torchrl_aui.factory import make_planner
 from torchrl_aui.gated import GATE_STEPS, GatedPlanner
 from torchrl_aui.experiments import calibrate_threshold
-from torchrl_aui.gates import CB, FSA, FUT, NSkip, ReplanGate
+from torchrl_aui.gates import CB, FSA, FUT, NSkip, ReplanGate, pooled_threshold
 from torchrl_aui.models import ProbabilisticEnsemble
 from torchrl_aui.planners import CEMPlanner, EnsembleModelEnv
 from torchrl_aui.tasks import get_task
@@ -320,6 +320,21 @@ def test_calibrate_cb_to_a_rate():
                                  iterations=5, tol=0.1)
     assert abs(result.rate - 0.5) <= 0.1
     assert result.threshold == next(t for t, r in result.history if r == result.rate)
+
+
+def test_calibrate_can_choose_by_a_monotone_fit_of_all_runs():
+    planner = tiny_planner(horizon=10)
+
+    def calibrate(pool):
+        return calibrate_threshold(ToyEnv(noise=(0.05, 0.05), lengths=(1000, 1000)), planner, CB,
+                                   0.3, initial=1.0, steps=30, iterations=4, tol=0.0, pool=pool)
+
+    closest, pooled = calibrate(False), calibrate(True)
+    assert pooled.history == closest.history  # the same runs; only the choice differs
+    assert (pooled.threshold, pooled.rate) == pooled_threshold(closest.history, 0.3)
+    nskip = calibrate_threshold(ToyEnv(noise=(0.1, 0.1), lengths=(1000, 1000)), tiny_planner(horizon=8),
+                                lambda n: NSkip(int(n)), 0.25, initial=0, steps=24, iterations=6, tol=0.0, pool=True)
+    assert nskip.threshold == 3 and isinstance(nskip.threshold, int)
 
 
 def test_calibrate_reseeds_every_run():

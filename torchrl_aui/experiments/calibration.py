@@ -25,7 +25,7 @@ from torchrl.envs import EnvBase
 
 from ..factory import make_planner
 from ..gated import GatedPlanner
-from ..gates import GATES, ReplanGate, gate_label, make_gate, parse_gate_spec, threshold_for_rate
+from ..gates import GATES, ReplanGate, gate_label, make_gate, parse_gate_spec, pooled_threshold, threshold_for_rate
 from ..io import read_jsonl
 from ..tasks import make_env
 from .options import check_log_planner, check_planner
@@ -42,8 +42,11 @@ class CalibrationResult:
 
     Attributes:
         threshold: the chosen value of the gate's hyper-parameter (``c``,
-            ``beta`` or ``n``): the tried value whose rate came closest.
-        rate: the replanning rate it achieved on its calibration rollouts.
+            ``beta`` or ``n``): the tried value whose rate came closest
+            (with ``pool=True``: whose rate on a monotone fit of all the
+            runs came closest).
+        rate: the replanning rate it achieved on its calibration rollouts
+            (with ``pool=True``: its fitted rate).
         target: the rate asked for.
         history: ``(threshold, rate)`` for every run, in order.
     """
@@ -111,6 +114,7 @@ def calibrate_threshold(
     tol: float = 0.02,
     seed: int | None = 0,
     on_run: Callable[[float, float], None] | None = None,
+    pool: bool = False,
 ) -> CalibrationResult:
     """Finds the threshold of ``gate_factory(threshold)`` that replans ``target_rate`` of the steps.
 
@@ -147,6 +151,12 @@ def calibrate_threshold(
         tol: accepted distance between achieved and target rate.
         seed: the seed of every run's episodes; ``None`` lets the runs draw
             new episodes from the env's and torch's current generators.
+        pool: choose among the tried thresholds by
+            :func:`~torchrl_aui.gates.pooled_threshold` (an isotonic fit of
+            every run's rate against its threshold) instead of the run
+            closest to the target. A threshold that makes an episode fail can
+            replan as often as a stricter one that does not, so single runs
+            are noisy near a gate's breaking point; the fit pools them.
         on_run: called with ``(threshold, rate)`` after every run, e.g. to
             show progress.
 
@@ -211,7 +221,11 @@ def calibrate_threshold(
         if any(proposal == t for t, _ in history):
             break
         threshold = proposal
-    best_threshold, best_rate = min(history, key=lambda h: abs(h[1] - target_rate))
+    if pool:
+        best_threshold, best_rate = pooled_threshold(history, target_rate)
+        best_threshold = next(t for t, _ in history if float(t) == best_threshold)  # keep the gate's type (int n)
+    else:
+        best_threshold, best_rate = min(history, key=lambda h: abs(h[1] - target_rate))
     return CalibrationResult(best_threshold, best_rate, target_rate, history)
 
 
