@@ -137,6 +137,7 @@ def test_a_new_gate_calibrates_runs_experiment_one_and_trains_with_no_library_ed
           "--iterations", "3", "--check-episodes", "1", "--out", str(tmp_path / "cal")])
     (record,) = json.loads((tmp_path / "cal" / "calibration.json").read_text())
     assert record["history"][0][0] == 2.5 and record["within_5pp"]  # started from AgeCap.initial_threshold
+    assert record["gate"] == f"AGE<{round(record['threshold'], 4)}"  # labelled by AgeCap.label
     assert set(AgeCap.updates) == {30}  # every gate built learnt from the planner's 30 transitions
     cap = round(record["threshold"], 4)
 

@@ -14,7 +14,7 @@ from torchrl_aui.analysis import MissingRunsError
 from torchrl_aui.experiments import (CalibrationTable, Exp2Report, calibrate_gates, exp2_report, paper_online_row,
                                      read_calibration, run_exp2)
 from torchrl_aui.gated import GatedPlanner
-from torchrl_aui.gates import GATES, ReplanGate, make_gate, register_gate
+from torchrl_aui.gates import GATES, make_gate
 from torchrl_aui.io import read_jsonl
 from torchrl_aui.tasks import make_env
 from torchrl_aui.factory import make_planner
@@ -81,46 +81,6 @@ def test_a_log_of_the_old_script_resumes(checkpoint, tmp_path, monkeypatch):
     assert table.records == sorted(old, key=lambda r: r["spec"])  # the whole log's table, as before
     assert read_jsonl(log) == old  # the old records stay as they were; the cut line is gone
     assert read_calibration(log) == table.records
-
-
-class StepCap(ReplanGate):
-    """A gate unknown to the library: trusts plan steps below ``cap``; needs the model update first."""
-
-    threshold_name = "cap"
-    initial_threshold = 2.5
-    strict = True
-    updates: list[int] = []
-
-    def __init__(self, cap: float):
-        super().__init__()
-        self.cap = float(cap)
-        self.updated = False
-
-    def on_model_update(self, model, data):
-        self.updated = True
-        StepCap.updates.append(data.shape[0])
-
-    def trust(self, td, step):
-        if not self.updated:
-            raise RuntimeError("StepCap used before on_model_update")
-        return step.float() < self.cap, step.float()
-
-
-@pytest.fixture
-def stepcap():
-    register_gate("stepcap", StepCap)
-    StepCap.updates.clear()
-    yield
-    GATES.pop("stepcap")
-
-
-def test_a_newly_registered_gate_calibrates_without_a_library_edit(checkpoint, tmp_path, stepcap):
-    table = calibrate_gates(checkpoint, ["stepcap"], [0.5], out=tmp_path, **SIZES)
-    (record,) = table.records
-    assert record["history"][0] == [2.5, pytest.approx(1 / 3)]
-    assert 1.0 < record["threshold"] <= 2.0 + 1e-6 and record["check_rates"] == [0.5, 0.5] and record["within_5pp"]
-    assert record["gate"] == f"stepcap,cap={round(record['threshold'], 4)}"
-    assert set(StepCap.updates) == {30}  # the buffer minus its random first episode, for every gate built
 
 
 def test_calibrate_gates_refuses_bad_input(checkpoint, tmp_path):
