@@ -25,7 +25,8 @@ from torchrl_aui.plotting import plot_rewards
 from torchrl_aui.training import train
 
 
-def main(argv=None):
+def build_parser() -> argparse.ArgumentParser:
+    """The command-line flags."""
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--task", default="pets_cartpole")
     p.add_argument("--stages", type=int, nargs="+", default=[15, 25, 40])
@@ -33,7 +34,11 @@ def main(argv=None):
     p.add_argument("--hidden", type=int, default=None, help="hidden width (cpu preset: 200)")
     p.add_argument("--holdout", type=float, default=None, help="holdout ratio (cpu preset: 0.1)")
     p.add_argument("--out", default="runs/exp1_model/h200")
-    args = p.parse_args(argv)
+    return p
+
+
+def main(argv=None):
+    args = build_parser().parse_args(argv)
     torch.set_num_threads(1)
     out = Path(args.out)
     overrides = {}

@@ -1,13 +1,14 @@
 """Every reading of a gate scored on the same plans: score against plan age, and the β each rate needs.
 
     python benchmarks/gate_readings.py --checkpoint runs/exp1_model/h200/checkpoint_ep25.pt \\
-        --planner population=200,elites=20,iterations=5,particles=10 --seeds 5 \\
-        --readings "bicho:lookahead=20" "bicho:lookahead=20,align=plan_start,reduce=mean" \\
+        --set population=200 elites=20 iterations=5 particles=10 --seeds 200 201 202 203 204 \\
+        --gates "bicho:lookahead=20" "bicho:lookahead=20,align=plan_start,reduce=mean" \\
         --paper "bicho:lookahead=20=1,8,64" --out docs/results/gate_readings_cartpole
 
-The episodes are driven by one controlling gate (``--control``, N-Skip(9) by
+The episodes (one per ``--seeds`` seed, env seed 10000 + seed; default
+200..204) are driven by one controlling gate (``--control``, N-Skip(9) by
 default: every plan is judged at ages 1..9). At every judged step, every
-``--readings`` gate (a spec without its threshold) scores the same rows, so
+reading (a ``--gates`` spec without its threshold) scores the same rows, so
 all readings see the same plans, states and ages. From the score of each plan
 at each age it estimates, for any threshold ``beta``, how long the plan would
 have been kept (the first age whose score reaches ``beta``; ages past the
@@ -34,7 +35,7 @@ import numpy as np
 import torch
 
 from torchrl_aui import keys as K
-from torchrl_aui.experiments import parse_planner
+from torchrl_aui.experiments import PLANNER_FIELDS, check_planner, parse_overrides
 from torchrl_aui.factory import make_planner
 from torchrl_aui.gated import GatedPlanner
 from torchrl_aui.gates import GATES, ReplanGate, make_gate, parse_gate_spec
@@ -117,26 +118,40 @@ def _probe(spec: str) -> ReplanGate:
     return make_gate((name, {**params, GATES[name].threshold_name: float("inf")}))
 
 
-def main(argv=None):
+def build_parser() -> argparse.ArgumentParser:
+    """The command-line flags (``--seeds`` a list, ``--gates`` the readings, ``--set`` as in ``torchrl-aui exp1``)."""
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--checkpoint", required=True)
-    p.add_argument("--planner", default=None)
-    p.add_argument("--control", default="nskip:n=9")
-    p.add_argument("--readings", nargs="+", required=True)
+    p.add_argument("--set", nargs="+", action="extend", default=[], metavar="KEY=VALUE", dest="sets",
+                   help="planner sizes replacing the checkpoint preset's, e.g. population=200 elites=20; "
+                        f"keys: {', '.join(PLANNER_FIELDS)}")
+    p.add_argument("--control", default="nskip:n=9", help="the gate spec that drives the episodes")
+    p.add_argument("--gates", nargs="+", required=True, metavar="SPEC",
+                   help="the readings: gate specs without their threshold, e.g. fut:lookahead=1 bicho:lookahead=20")
     p.add_argument("--paper", nargs="*", default=[], help="reading=b1,b2,...: rates at these thresholds")
-    p.add_argument("--seeds", type=int, default=5)
-    p.add_argument("--first-seed", type=int, default=200)
+    p.add_argument("--seeds", type=int, nargs="+", default=[200, 201, 202, 203, 204], metavar="SEED",
+                   help="episode seeds, a list (default: 200 201 202 203 204)")
     p.add_argument("--out", default="runs/gate_readings")
+    return p
+
+
+def main(argv=None):
+    p = build_parser()
     args = p.parse_args(argv)
     torch.set_num_threads(1)
+    try:
+        planner_cfg = check_planner(parse_overrides(args.sets, PLANNER_FIELDS))
+    except ValueError as err:
+        p.error(str(err))
+    readings = args.gates
     task, preset, model, _ = load_pretrained(args.checkpoint)
-    preset = preset.replace(**parse_planner(args.planner))
+    preset = preset.replace(**planner_cfg)
     control = make_gate(args.control)
     cap = min(getattr(control, "n", preset.plan_horizon - 1), preset.plan_horizon - 1) + 1
-    gate = Probed(control, {r: _probe(r) for r in args.readings})
+    gate = Probed(control, {r: _probe(r) for r in readings})
     policy = GatedPlanner(make_planner(task, model, preset), gate)
     rewards = []
-    for seed in range(args.first_seed, args.first_seed + args.seeds):
+    for seed in args.seeds:
         env = policy.prepare_env(make_env(task))
         env.set_seed(10_000 + seed)
         torch.manual_seed(seed)
@@ -155,7 +170,7 @@ def main(argv=None):
     with open(out / "readings.csv", "w", newline="") as f:
         w = csv.writer(f)
         w.writerow(["reading", "age", "n", "q25", "median", "q75"])
-        for r in args.readings:
+        for r in readings:
             for age in sorted(by_age[r]):
                 v = np.array(by_age[r][age])
                 w.writerow([r, age, len(v), *np.quantile(v, [0.25, 0.5, 0.75]).round(6)])
@@ -163,7 +178,7 @@ def main(argv=None):
     with open(out / "beta_for_rate.csv", "w", newline="") as f:
         w = csv.writer(f)
         w.writerow(["reading", *[f"beta_{t}" for t in TARGETS]])
-        for r in args.readings:
+        for r in readings:
             betas = [beta_for_rate(plans, r, t, cap) for t in TARGETS]
             w.writerow([r, *[f"{b:.4g}" for b in betas]])
             lines.append(f"| {r} | " + " | ".join(f"{b:.3g}" for b in betas) + " |")
@@ -181,11 +196,11 @@ def main(argv=None):
     import matplotlib.pyplot as plt
 
     groups = defaultdict(list)
-    for r in args.readings:
+    for r in readings:
         groups[r.partition(":")[0]].append(r)
     fig, axes = plt.subplots(len(groups), 1, figsize=(9, 2.8 * len(groups)), squeeze=False)
-    for ax, (gate_name, readings) in zip(axes[:, 0], groups.items()):
-        for r in readings:
+    for ax, (gate_name, group) in zip(axes[:, 0], groups.items()):
+        for r in group:
             ages = sorted(by_age[r])
             ax.plot(ages, [float(np.median(by_age[r][a])) for a in ages], marker=".",
                     label=r.partition(":")[2] or "(defaults)")

@@ -1,10 +1,10 @@
 """The comparison that decides: gates at calibrated replanning rates against N-Skip at the same rate.
 
     python benchmarks/gates_vs_nskip.py --checkpoint runs/exp1_model/h200/checkpoint_ep25.pt \\
-        --planner population=200,elites=20,iterations=5,particles=10 \\
+        --set population=200 elites=20 iterations=5 particles=10 \\
         --gates "fut:lookahead=1" "bicho:lookahead=20,align=plan_start,window=shrinking" fsa \\
         --targets 0.4 0.3 0.2 0.15 0.1 --fixed "bicho:beta=64,lookahead=20" "fut:beta=4,lookahead=1" \\
-        --seeds 10 --workers 2 --out runs/gates_vs_nskip_cartpole
+        --seeds 0 1 2 3 4 5 6 7 8 9 --workers 2 --out runs/gates_vs_nskip_cartpole
 
 (docs/results.md has the exact commands of the committed tables.)
 
@@ -14,7 +14,8 @@ Three phases, each resumable (finished work is appended to a jsonl file in
 1. **Calibration.** Every gate first learns from the model and its
    pre-training data, as in Experiment I
    (:func:`torchrl_aui.experiments.pretrained_gate`: FSA takes its step-0
-   error distribution from it). For every gate family (a
+   error distribution from it). ``--set`` replaces planner sizes of the
+   checkpoint's preset, as in ``torchrl-aui exp1``. For every gate family (a
    spec without its threshold) and target rate, :func:`~torchrl_aui.experiments.calibrate_threshold` picks the
    threshold on ``--calibration-episodes`` episodes per iteration drawn from
    seed ``--calibration-seed``; no reward is looked at
@@ -26,9 +27,9 @@ Three phases, each resumable (finished work is appended to a jsonl file in
    show (FSA on Cartpole).
 2. **Episodes.** PETS, N-Skip for every ``--nskip`` n, each calibrated gate
    and each ``--fixed`` spec (a gate with its threshold set, e.g. the paper's
-   rows at the paper's β) run on the same ``--seeds`` episodes (env seeds
-   10000 + k, :func:`torchrl_aui.experiments.run_episode` of Experiment I;
-   ``episodes.jsonl``).
+   rows at the paper's β) run on the same episodes, one per seed of the
+   ``--seeds`` list (env seed 10000 + seed, :func:`torchrl_aui.experiments.run_episode`
+   of Experiment I; ``episodes.jsonl``).
 3. **Report.** Every gate row is compared with N-Skip at its own mean
    replanning rate, interpolated between the two N-Skip settings around it,
    paired by seed, with Student's t interval on the mean difference
@@ -49,8 +50,8 @@ import torch
 from tqdm import tqdm
 
 from torchrl_aui.analysis import paired_vs_nskip
-from torchrl_aui.experiments import (PAPER, calibrate_threshold, parse_planner, pretrained, pretrained_gate,
-                                     run_episode)
+from torchrl_aui.experiments import (PAPER, PLANNER_FIELDS, calibrate_threshold, check_planner, parse_overrides,
+                                     pretrained, pretrained_gate, run_episode)
 from torchrl_aui.factory import make_planner
 from torchrl_aui.gates import GATES, gate_label, make_gate, parse_gate_spec, pooled_threshold
 from torchrl_aui.io import append_jsonl, read_json, read_jsonl
@@ -255,18 +256,21 @@ def plot(out: Path, rows: list[dict], by_spec: dict, nskip_specs: list[str], pap
     plt.close(fig)
 
 
-def main(argv=None):
+def build_parser() -> argparse.ArgumentParser:
+    """The command-line flags (``--seeds`` a list, ``--gates`` the families, ``--set`` as in ``torchrl-aui exp1``)."""
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--checkpoint", required=True)
-    p.add_argument("--planner", default=None, help="planner sizes replacing the checkpoint preset's")
+    p.add_argument("--set", nargs="+", action="extend", default=[], metavar="KEY=VALUE", dest="sets",
+                   help="planner sizes replacing the checkpoint preset's, e.g. population=200 elites=20; "
+                        f"keys: {', '.join(PLANNER_FIELDS)}")
     p.add_argument("--gates", nargs="*", default=[], help="gate families: specs without their threshold")
     p.add_argument("--targets", type=float, nargs="+", default=[0.4, 0.3, 0.2, 0.15, 0.1])
     p.add_argument("--fixed", nargs="*", default=[],
                    help="full gate specs run as they are, without calibration (e.g. the paper's rows)")
     p.add_argument("--nskip", type=int, nargs="+", default=[1, 2, 3, 4, 5, 6, 7, 8, 9, 11, 14])
-    p.add_argument("--seeds", type=int, default=10, help="episodes per setting")
-    p.add_argument("--first-seed", type=int, default=0,
-                   help="episode seeds are first-seed .. first-seed + seeds - 1 (env seed 10000 + seed)")
+    p.add_argument("--seeds", type=int, nargs="+", default=list(range(10)), metavar="SEED",
+                   help="episode seeds, a list, one episode per setting and seed (env seed 10000 + seed; "
+                        "default: 0 1 ... 9)")
     p.add_argument("--calibration-episodes", type=int, default=4)
     p.add_argument("--calibration-iterations", type=int, default=5)
     p.add_argument("--calibration-seed", type=int, default=0)
@@ -283,9 +287,17 @@ def main(argv=None):
                    help="the table splits replanning and reward at this step (Cartpole: the swing-up is over by 50)")
     p.add_argument("--out", default="runs/gates_vs_nskip")
     p.add_argument("--csv", default=None, help="also write the table to this path")
+    return p
+
+
+def main(argv=None):
+    p = build_parser()
     args = p.parse_args(argv)
     torch.set_num_threads(1)
-    planner_cfg = parse_planner(args.planner)
+    try:
+        planner_cfg = check_planner(parse_overrides(args.sets, PLANNER_FIELDS))
+    except ValueError as err:
+        p.error(str(err))
     for family in args.gates:
         make_gate(with_threshold(family, args.initial))  # fail early on a bad spec
     for spec in args.fixed:
@@ -322,7 +334,7 @@ def main(argv=None):
     ep_log = out / "episodes.jsonl"
     episodes = read_jsonl(ep_log, what="episode log")
     have = {(e["spec"], e["seed"]) for e in episodes}
-    seeds = range(args.first_seed, args.first_seed + args.seeds)
+    seeds = list(dict.fromkeys(args.seeds))
     todo = [{"checkpoint": args.checkpoint, "spec": s, "seed": seed, "planner": planner_cfg} for s in specs
             for seed in seeds if (s, seed) not in have]
     bar = tqdm(_pool_map(run_episode, todo, args.workers), total=len(todo), desc="episodes")

@@ -16,15 +16,20 @@ from torchrl_aui.plotting import plot_rewards
 from torchrl_aui.training import METRICS, train
 
 
-def main(argv=None):
-    p = argparse.ArgumentParser()
+def build_parser() -> argparse.ArgumentParser:
+    """The command-line flags (``--seeds`` a list)."""
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     p.add_argument("--episodes", type=int, default=15)
     p.add_argument("--target", type=float, default=160.0)
     p.add_argument("--runs", default="runs/learning_cartpole")
     p.add_argument("--out", default="docs/results")
     p.add_argument("--resume", action="store_true")
-    args = p.parse_args(argv)
+    return p
+
+
+def main(argv=None):
+    args = build_parser().parse_args(argv)
     torch.set_num_threads(1)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)

@@ -62,14 +62,19 @@ def open_loop_errors(checkpoint: str, data: dict, particles: int) -> torch.Tenso
     return (im.obs_loc[:, 0] - truth).norm(dim=-1)
 
 
-def main(argv=None):
+def build_parser() -> argparse.ArgumentParser:
+    """The command-line flags."""
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--checkpoints", nargs="+", required=True)
     p.add_argument("--collect-with", default=None, help="checkpoint whose PETS collects the test episodes")
     p.add_argument("--episodes", type=int, default=3)
     p.add_argument("--particles", type=int, default=20)
     p.add_argument("--out", default="runs/open_loop_error")
-    args = p.parse_args(argv)
+    return p
+
+
+def main(argv=None):
+    args = build_parser().parse_args(argv)
     torch.set_num_threads(1)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)

@@ -308,7 +308,8 @@ def _fmt_table(results: list[dict]) -> str:
     return "\n".join(lines)
 
 
-def main(argv=None) -> dict:
+def build_parser() -> argparse.ArgumentParser:
+    """The command-line flags."""
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--task", default="pets_cartpole")
     parser.add_argument("--presets", nargs="+", default=["cpu", "paper"])
@@ -322,7 +323,11 @@ def main(argv=None) -> dict:
     parser.add_argument("--breakdown", action="store_true",
                         help="also time where our plan's time goes (as many plans as --reps)")
     parser.add_argument("--json", default=None, help="also write the results to this file")
-    args = parser.parse_args(argv)
+    return parser
+
+
+def main(argv=None) -> dict:
+    args = build_parser().parse_args(argv)
     torch.set_num_threads(args.threads)
     task = get_task(args.task)
     info = {

@@ -20,9 +20,10 @@ random band. ``pets_cartpole`` is not trained here: when
 ``benchmarks/learning_cartpole.py``) exists, its rows are read and put in the
 table with a fresh random baseline.
 
-Preset fields can be changed per task with ``--override
-TASK:FIELD=VALUE`` (e.g. ``pets_halfcheetah:task_horizon=300``); the table
-states every override.
+Preset fields can be changed per task with ``--set TASK:FIELD=VALUE ...``
+(e.g. ``--set pets_halfcheetah:task_horizon=300 pets_reacher:epochs=10``;
+the values are read as by ``torchrl-aui train --set``); the table states
+every override. ``--seeds`` is a list of seeds, as everywhere.
 """
 from __future__ import annotations
 
@@ -39,6 +40,8 @@ from pathlib import Path
 
 import torch
 
+from torchrl_aui.cli import PRESET_FIELDS
+from torchrl_aui.experiments import parse_overrides
 from torchrl_aui.io import read_json
 from torchrl_aui.tasks import get_task, make_env
 from torchrl_aui.training import train
@@ -126,14 +129,14 @@ def summarise(task_name, per_seed: dict, random_rewards: list[float], *, episode
 
 
 def _parse_overrides(items: list[str]) -> dict[str, dict]:
-    out: dict[str, dict] = {}
+    """``["pets_reacher:epochs=10", "pets_pusher:population=200,elites=20"]`` -> preset overrides per task."""
+    by_task: dict[str, list[str]] = {}
     for item in items:
-        task, _, assignment = item.partition(":")
-        field, _, value = assignment.partition("=")
-        if not (task and field and value):
-            raise SystemExit(f"--override wants TASK:FIELD=VALUE, got {item!r}")
-        out.setdefault(task, {})[field] = json.loads(value)
-    return out
+        task, colon, assignment = item.partition(":")
+        if not (task and colon and "=" in assignment):
+            raise ValueError(f"--set wants TASK:FIELD=VALUE, got {item!r}")
+        by_task.setdefault(task, []).append(assignment)
+    return {task: parse_overrides(a, PRESET_FIELDS, what=f"--set {task}") for task, a in by_task.items()}
 
 
 def cartpole_from_learning_run(path: Path, n_random: int, runs: Path):
@@ -249,24 +252,35 @@ def markdown(results: dict, command: str) -> str:
     return "\n".join(lines)
 
 
-def main(argv=None):
+def build_parser() -> argparse.ArgumentParser:
+    """The command-line flags (``--seeds`` a list, ``--set TASK:FIELD=VALUE ...``)."""
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--tasks", nargs="+", default=list(TASKS))
     p.add_argument("--episodes", nargs="+", default=[],
                    help="planner episodes: one int for every task, or TASK=N pairs "
                         f"(defaults {EPISODES})")
-    p.add_argument("--seeds", type=int, nargs="+", default=[0])
+    p.add_argument("--seeds", type=int, nargs="+", default=[0], metavar="SEED", help="seeds, a list (default: 0)")
     p.add_argument("--random-episodes", type=int, default=10,
                    help="extra random episodes per seed for the random baseline")
-    p.add_argument("--override", action="append", default=[], metavar="TASK:FIELD=VALUE",
-                   help="change a preset field for one task (JSON value)")
+    p.add_argument("--set", nargs="+", action="extend", default=[], metavar="TASK:FIELD=VALUE", dest="sets",
+                   help="preset fields to replace for one task, e.g. pets_halfcheetah:task_horizon=300; "
+                        f"fields: {', '.join(PRESET_FIELDS)}")
     p.add_argument("--cartpole-csv", default=CARTPOLE_CSV,
                    help="learning_cartpole.py's csv to include pets_cartpole from ('' to skip)")
     p.add_argument("--runs", default="runs/tasks_benchmark")
     p.add_argument("--out", default="docs/results")
     p.add_argument("--resume", action="store_true", help="continue each run from its checkpoint")
     p.add_argument("--no-progress", action="store_true")
+    return p
+
+
+def main(argv=None):
+    p = build_parser()
     args = p.parse_args(argv)
+    try:
+        overrides = _parse_overrides(args.sets)
+    except ValueError as err:
+        p.error(str(err))
     torch.set_num_threads(1)
     command = "python benchmarks/tasks.py " + " ".join(shlex.quote(a) for a in (argv if argv is not None else sys.argv[1:]))
 
@@ -277,7 +291,6 @@ def main(argv=None):
             episodes[t] = int(n)
         else:
             episodes = {t: int(e) for t in args.tasks}
-    overrides = _parse_overrides(args.override)
     runs, out = Path(args.runs), Path(args.out)
 
     results: dict = {}

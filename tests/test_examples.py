@@ -72,7 +72,7 @@ def test_calibrate_nskip_and_resume(checkpoint, tmp_path):
 
 def test_fut_kl_terms_covers_every_plan_age(checkpoint, capsys):
     bench = _load_benchmark("fut_kl_terms")
-    bench.main(["--checkpoint", checkpoint, "--seeds", "1"])
+    bench.main(["--checkpoint", checkpoint, "--seeds", "0"])
     rows = [line.split("|")[1:-1] for line in capsys.readouterr().out.splitlines()[2:]]
     assert [int(r[0]) for r in rows] == list(range(1, 8))  # plan horizon 8: ages 1..7
     for _, steps, var_term, mean_term, kl, _ in rows:
@@ -92,7 +92,7 @@ def test_gates_vs_nskip_calibrates_pairs_and_resumes(checkpoint, tmp_path):
     bench = _load_benchmark("gates_vs_nskip")
     guesses = tmp_path / "beta_for_rate.csv"
     guesses.write_text("reading,beta_0.3,beta_0.1\ngap:lookahead=8,0.25,nan\n")
-    args = ["--checkpoint", checkpoint, "--seeds", "2", "--out", str(tmp_path), "--gates", "gap:lookahead=8", "fsa",
+    args = ["--checkpoint", checkpoint, "--seeds", "0", "1", "--out", str(tmp_path), "--gates", "gap:lookahead=8", "fsa",
             "--targets", "0.3", "--nskip", "1", "2", "3", "--fixed", "fut:beta=2,lookahead=1",
             "--calibration-episodes", "1", "--calibration-iterations", "2", "--initial-from", str(guesses),
             "--csv", str(tmp_path / "copy.csv"), "--phase-split", "10"]
@@ -116,7 +116,7 @@ def test_gates_vs_nskip_calibrates_pairs_and_resumes(checkpoint, tmp_path):
     assert len((tmp_path / "episodes.jsonl").read_text().splitlines()) == 14
     assert len((tmp_path / "calibration.jsonl").read_text().splitlines()) == 2
     with pytest.raises(SystemExit, match="holds results"):
-        bench.main([*args, "--planner", "population=12,elites=3"])
+        bench.main([*args, "--set", "population=12", "elites=3"])
 
 
 
@@ -124,7 +124,7 @@ def test_gates_vs_nskip_grid_chooses_each_target_by_a_monotone_fit(checkpoint, t
     from torchrl_aui.gates import pooled_threshold
 
     bench = _load_benchmark("gates_vs_nskip")
-    args = ["--checkpoint", checkpoint, "--seeds", "1", "--out", str(tmp_path), "--gates", "cb",
+    args = ["--checkpoint", checkpoint, "--seeds", "0", "--out", str(tmp_path), "--gates", "cb",
             "--grid", "0.1", "1", "10", "--targets", "0.5", "0.25", "--nskip", "1", "--calibration-episodes", "1"]
     bench.main(args)
     grid = [json.loads(line) for line in (tmp_path / "grid.jsonl").read_text().splitlines()]
@@ -147,7 +147,7 @@ def test_gate_readings_scores_every_reading_on_the_same_plans(checkpoint, tmp_pa
 
     bench = _load_benchmark("gate_readings")
     readings = ["fut:lookahead=1", "fut:lookahead=1,scale=model", "gap:lookahead=8,reference=planned_state"]
-    bench.main(["--checkpoint", checkpoint, "--control", "nskip:n=3", "--readings", *readings, "--seeds", "1",
+    bench.main(["--checkpoint", checkpoint, "--control", "nskip:n=3", "--gates", *readings, "--seeds", "200",
                 "--paper", "fut:lookahead=1=0.5,5", "--out", str(tmp_path)])
     rows = list(csv.DictReader(open(tmp_path / "readings.csv")))
     assert {r["reading"] for r in rows} == set(readings)
@@ -168,3 +168,20 @@ def test_rate_estimate_from_plan_scores():
     assert bench.rate_at(bench.plans_from_log([(1, {"r": 0}), (2, {"r": 0}), (1, {"r": 0})]), "r", 1, 3) == 2 / 6
     beta = bench.beta_for_rate(plans, "r", 2 / (3 + 1), cap=4)
     assert 0.5 < beta <= 2.0
+
+
+def test_benchmark_sets_are_checked_before_any_work(capsys):
+    tasks = _load_benchmark("tasks")
+    assert tasks._parse_overrides(["pets_reacher:epochs=10", "pets_halfcheetah:task_horizon=300,population=50",
+                                   "pets_reacher:weight_decays=0,0,0"]) == {
+        "pets_reacher": {"epochs": 10, "weight_decays": (0, 0, 0)},
+        "pets_halfcheetah": {"task_horizon": 300, "population": 50}}
+    with pytest.raises(ValueError, match="TASK:FIELD=VALUE"):
+        tasks._parse_overrides(["epochs=10"])
+    with pytest.raises(SystemExit):
+        tasks.main(["--tasks", "pets_reacher", "--set", "pets_reacher:hiden=3"])
+    assert "--set pets_reacher: unknown field 'hiden'" in capsys.readouterr().err
+    for name, extra in (("gates_vs_nskip", []), ("gate_readings", ["--gates", "fsa"]), ("fut_kl_terms", [])):
+        with pytest.raises(SystemExit):
+            _load_benchmark(name).main(["--checkpoint", "no_such_checkpoint.pt", *extra, "--set", "hidden=3"])
+        assert "unknown field 'hidden'" in capsys.readouterr().err, name
