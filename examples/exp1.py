@@ -9,7 +9,8 @@ the figures to --out, through torchrl_aui.experiments.run_exp1:
         --set population=200 elites=20 iterations=5 particles=10 --workers 2
 
 Finished episodes are appended to <out>/episodes.jsonl; rerunning the command
-runs only the missing ones (an interrupted sweep resumes).
+runs only the missing ones (an interrupted sweep resumes). --video 0 records
+the episodes of seed 0 as videos in <out>/videos, each replan marked.
 """
 from __future__ import annotations
 
@@ -23,7 +24,7 @@ def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     args = exp1_arguments(parser).parse_args(argv)
     result = run_exp1(args.checkpoint, args.gates, args.seeds, out=args.out, planner=parse_overrides(args.sets, PLANNER_FIELDS),
-                      runner=SweepRunner.from_args(args))
+                      runner=SweepRunner.from_args(args), video_seeds=args.video)
     print(next(path for path in result.paths if path.name == "table.md").read_text())
     return result
 

@@ -2,6 +2,7 @@
 
     python examples/train.py --task pets_cartpole --preset cpu --episodes 15 --seeds 0
     python examples/train.py --gates bicho:beta=8,lookahead=10 --out runs/bicho
+    python examples/train.py --gates nskip:n=3 --video 5   # videos of episodes 5, 10, 15 in <run>/videos
 
 Each (gate, seed) run writes <out>/seed<k>/ (metrics.csv, TorchRL logger
 files, checkpoint.pt, reward.png; with several gates <out>/<gate label>/seed<k>/);
@@ -30,7 +31,7 @@ def main(argv=None):
             # A TorchRL Collector, ReplayBuffer and Trainer assembled from the hooks of torchrl_aui.training.hooks
             result = train(args.task, args.preset, episodes=args.episodes, seed=seed, gate=spec,
                            out_dir=root / (gate_label(spec) if len(args.gates) > 1 else "") / f"seed{seed}",
-                           resume=args.resume, logger=args.logger, device=args.device,
+                           resume=args.resume, logger=args.logger, device=args.device, video=args.video,
                            **parse_overrides(args.sets, PRESET_FIELDS))
             plot_rewards({f"seed {seed}": result.rows}, result.out_dir / "reward.png",
                          title=f"{spec} on {args.task} ({args.preset} preset)")

@@ -13,6 +13,7 @@ ROOT = Path(__file__).resolve().parents[1] / "torchrl_aui"
 LAYERS = {
     "keys": 0, "io": 0, "processing": 0,
     "analysis": 1, "plotting": 1,
+    "video": 1,
     "models": 2, "tasks": 2,
     "planners": 3,
     "gates": 4,

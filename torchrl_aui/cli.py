@@ -71,6 +71,9 @@ def train_arguments(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
     p.add_argument("--logger", default="csv", help="csv, tensorboard, wandb, mlflow or none")
     p.add_argument("--device", default="cpu")
     p.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
+    p.add_argument("--video", type=int, default=None, metavar="EVERY",
+                   help="record every EVERY-th planner episode and the last one as a video, replans marked, in "
+                   "<run dir>/videos/iteration<NNN>.mp4 (.gif without the video extra); default: none")
     _imports(p)
     return p
 
@@ -82,6 +85,9 @@ def exp1_arguments(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
     _seeds(p, list(range(10)))
     _sets(p, PLANNER_FIELDS, "planner sizes of the checkpoint's preset")
     p.add_argument("--out", default="runs/exp1", help="folder of episodes.jsonl, the tables and the figures")
+    p.add_argument("--video", type=int, nargs="+", default=None, metavar="SEED",
+                   help="seeds (among --seeds) whose episodes are recorded as videos, replans marked, in "
+                   "<out>/videos/<label>_seed<k>.mp4 (.gif without the video extra); default: none")
     SweepRunner.add_arguments(p)
     return p
 
@@ -135,7 +141,8 @@ def _train(args) -> None:
         for seed in args.seeds:
             run_dir = root / (gate_label(spec) if len(args.gates) > 1 else "") / f"seed{seed}"
             result = train(args.task, args.preset, episodes=args.episodes, seed=seed, out_dir=run_dir,
-                           resume=args.resume, logger=args.logger, device=args.device, gate=spec, **overrides)
+                           resume=args.resume, logger=args.logger, device=args.device, gate=spec, video=args.video,
+                           **overrides)
             plot_rewards({f"seed {seed}": result.rows}, result.out_dir / "reward.png",
                          title=f"{spec} on {args.task} ({args.preset} preset)")
             best = max(result.rewards[1:], default=float("nan"))
@@ -146,8 +153,11 @@ def _train(args) -> None:
 
 def _exp1(args) -> None:
     result = run_exp1(args.checkpoint, args.gates, args.seeds, out=args.out,
-                      planner=parse_overrides(args.sets, PLANNER_FIELDS), runner=SweepRunner.from_args(args))
+                      planner=parse_overrides(args.sets, PLANNER_FIELDS), runner=SweepRunner.from_args(args),
+                      video_seeds=args.video)
     print(next(path for path in result.paths if path.name == "table.md").read_text(), end="")
+    for path in result.videos:
+        print(f"video: {path}")
 
 
 def _exp2(args) -> None:

@@ -11,7 +11,10 @@ or on worker processes or a Ray cluster). It writes to ``out``:
   (:func:`table_rows`, :func:`write_table`), next to the paper's numbers
   (:data:`~torchrl_aui.experiments.paper.PAPER`);
 * ``reward_vs_replanning.png``, ``trajectory_quality.png`` and
-  ``gate_scores.png`` (:func:`write_figures`).
+  ``gate_scores.png`` (:func:`write_figures`);
+* with ``video_seeds``, ``videos/<label>_seed<k>.mp4`` (``.gif`` without the
+  ``video`` extra): the episodes of those seeds, each step where the gate
+  replans marked (:mod:`torchrl_aui.video`).
 
 An episode of seed ``k`` runs on env seed ``10000 + k`` with torch seeded by
 ``k``. Before it, its gate learns from the pre-trained model through the
@@ -59,6 +62,7 @@ from ..factory import make_planner
 from ..gated import GatedPlanner
 from ..gates import GATES, gate_label, make_gate, parse_gate_spec
 from ..tasks import make_env
+from ..video import FrameCapture, video_name, video_paths, write_clip
 from .options import check_log_planner, check_planner
 from .paper import PAPER, PAPER_COLUMNS, SWEEPS
 from .pretrained import pretrained, pretrained_gate
@@ -85,7 +89,16 @@ def run_episode(job: Mapping[str, Any]) -> dict:
     Args:
         job: ``{"checkpoint": path, "spec": gate spec, "seed": int}`` and
             optionally ``"planner"``, planner-size overrides
-            (:func:`check_planner`).
+            (:func:`check_planner`), and ``"video"``, a file (``.mp4``,
+            ``.gif``) or a stem (the suffix of
+            :func:`~torchrl_aui.video.default_formats` is added) to record
+            the episode to, its replans marked. The env then renders every
+            frame (``render_mode="rgb_array"``); rendering draws no random
+            number, so the episode is the same as without, but ``wall``
+            includes it. ``"video_env"``: keyword arguments of that env
+            (:func:`~torchrl_aui.tasks.make_env`), e.g. ``{"camera_name":
+            "front"}``, for the view only. Neither is part of the job's key
+            (:data:`EPISODE_KEY`).
 
     Returns:
         The episode's record: ``spec``, ``label``, ``seed``, ``planner``,
@@ -94,7 +107,7 @@ def run_episode(job: Mapping[str, Any]) -> dict:
         model rows, ``replanned`` (``"0"``/``"1"`` per step), ``score`` (the
         gate's, ``None`` where it was not consulted), ``rewards`` (per step),
         and the prediction error by plan step (``err_sum``, ``err_cnt``,
-        ``err_min``).
+        ``err_min``); with a ``"video"``, ``video``: the files written.
 
     Raises:
         KeyError: the job lacks ``checkpoint``, ``spec`` or ``seed``.
@@ -108,14 +121,22 @@ def run_episode(job: Mapping[str, Any]) -> dict:
     preset = loaded.preset.replace(**planner_cfg)
     planner = make_planner(loaded.task, loaded.model, preset)
     policy = GatedPlanner(planner, pretrained_gate(job["spec"], job["checkpoint"]))
-    env = policy.prepare_env(make_env(loaded.task))
+    video = job.get("video")
+    view = {"render_mode": "rgb_array", **job.get("video_env", {})} if video else {}
+    env = policy.prepare_env(make_env(loaded.task, **view))
+    capture = FrameCapture() if video else None
+    if capture is not None:
+        env.append_transform(capture)
     env.set_seed(ENV_SEED_OFFSET + job["seed"])
     torch.manual_seed(job["seed"])
     start = time.perf_counter()
     td = env.rollout(preset.task_horizon, policy=policy, break_when_any_done=True)
     wall = time.perf_counter() - start
     head = {"spec": job["spec"], "label": gate_label(job["spec"]), "seed": job["seed"], "planner": planner_cfg}
-    return {**head, **_episode_fields(td, policy, preset.plan_horizon, wall)}
+    record = {**head, **_episode_fields(td, policy, preset.plan_horizon, wall)}
+    if capture is not None:
+        record["video"] = [str(path) for path in write_clip(capture.take(), video)]
+    return record
 
 
 def _episode_fields(td: TensorDictBase, policy: GatedPlanner, horizon: int, wall: float) -> dict:
@@ -188,16 +209,19 @@ class Exp1Result:
             (:func:`run_episode`'s fields and ``"job_key"``).
         rows: the table rows, one per spec (:func:`table_rows`).
         paths: the files written: ``table.csv``, ``table.md``, then the figures.
+        videos: the videos of ``video_seeds``' episodes, by job order.
     """
 
     records: list[dict]
     rows: list[dict]
     paths: list[Path] = field(default_factory=list)
+    videos: list[Path] = field(default_factory=list)
 
 
 def run_exp1(checkpoint: str | os.PathLike, gates: Sequence[str] | None, seeds: Iterable[int], *,
              out: str | os.PathLike, planner: Mapping[str, Any] | None = None, runner: SweepRunner | None = None,
-             paper: Mapping[str, Sequence[float]] | None = None, plots: bool = True) -> Exp1Result:
+             paper: Mapping[str, Sequence[float]] | None = None, plots: bool = True,
+             video_seeds: Iterable[int] | None = None, video_env: Mapping[str, Any] | None = None) -> Exp1Result:
     """Runs Experiment I: one episode per gate spec and seed on a pre-trained model; writes its table and figures.
 
     Args:
@@ -213,14 +237,23 @@ def run_exp1(checkpoint: str | os.PathLike, gates: Sequence[str] | None, seeds: 
         paper: the paper's rows by label for the table's ``paper`` columns;
             default: the task's in :data:`~torchrl_aui.experiments.paper.PAPER`.
         plots: write the figures.
+        video_seeds: seeds (among ``seeds``) whose episodes, of every gate
+            spec, are recorded to ``out/videos/<label>_seed<k>.mp4`` (``.gif``
+            without the ``video`` extra), each replan marked; the job field
+            ``"video"`` of :func:`run_episode`. An episode already in the log
+            without its video is run again in this process to record it (the
+            same episode: it is seeded from its job); the log keeps its record.
+        video_env: keyword arguments of the rendering env for the view, e.g.
+            ``{"camera_name": "front"}`` (the job field ``"video_env"``).
 
     Returns:
         An :class:`Exp1Result`.
 
     Raises:
         ValueError: an unknown planner field, no gates and no default sweep
-            for the task, a gate spec or seed given twice, or a log in
-            ``out`` holding episodes of another planner config.
+            for the task, a gate spec or seed given twice, a video seed not
+            in ``seeds``, or a log in ``out`` holding episodes of another
+            planner config.
         TypeError: ``seeds`` is a number (a count) rather than the seeds.
         KeyError, TypeError, ValueError: a bad gate spec (:func:`~torchrl_aui.gates.make_gate`).
         JobError: an episode failed; the finished ones are in the log.
@@ -236,13 +269,49 @@ def run_exp1(checkpoint: str | os.PathLike, gates: Sequence[str] | None, seeds: 
     seeds = _check_sweep(gates, seeds)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    records = _run_jobs(episode_jobs(checkpoint, gates, seeds, planner), out / "episodes.jsonl", planner, runner)
+    jobs = _with_videos(episode_jobs(checkpoint, gates, seeds, planner), seeds, video_seeds, out / "videos",
+                        video_env)
+    records = _run_jobs(jobs, out / "episodes.jsonl", planner, runner)
+    videos = _missing_videos(jobs)
     rows = table_rows(records, gates, PAPER.get(task, {}) if paper is None else paper)
     paths = write_table(rows, out)
     if plots:
         sizes = ", ".join(f"{k} {v}" for k, v in planner.items()) or "preset planner"
         paths += write_figures(records, rows, out, title=f"Experiment I, {task}\n({sizes})")
-    return Exp1Result(records, rows, paths)
+    return Exp1Result(records, rows, paths, videos)
+
+
+def _with_videos(jobs: list[dict], seeds: list[int], video_seeds: Iterable[int] | None, folder: Path,
+                 video_env: Mapping[str, Any] | None = None) -> list[dict]:
+    """``jobs`` with ``"video": <folder>/<label>_seed<k>`` (and ``"video_env"``) on those of ``video_seeds``."""
+    if video_seeds is None:
+        return jobs
+    if video_env is not None and not isinstance(video_env, Mapping):
+        raise TypeError(f"video_env is a dict of env keyword arguments, got {video_env!r}")
+    if isinstance(video_seeds, int):
+        raise TypeError(f"video_seeds is a list of seeds, got {video_seeds!r}")
+    wanted = set(video_seeds)
+    if wanted - set(seeds):
+        raise ValueError(f"video seeds {sorted(wanted - set(seeds))} are not among the seeds {seeds}")
+    folder = folder.resolve()
+    for job in jobs:
+        if job["seed"] in wanted:
+            job["video"] = str(folder / f"{video_name(gate_label(job['spec']))}_seed{job['seed']}")
+            if video_env:
+                job["video_env"] = dict(video_env)
+    return jobs
+
+
+def _missing_videos(jobs: list[dict]) -> list[Path]:
+    """The video files of the video jobs, recording again the episodes whose files are missing (logged earlier)."""
+    paths = []
+    for job in jobs:
+        if "video" in job:
+            files = video_paths(job["video"])
+            if not all(p.exists() for p in files):
+                run_episode(job)
+            paths += files
+    return paths
 
 
 def table_rows(records: Iterable[Mapping], specs: Sequence[str],

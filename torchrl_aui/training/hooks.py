@@ -23,6 +23,13 @@ at the same op run in the order they were registered:
   :class:`EpisodeMetrics` writes ``metrics.csv``, :class:`EpisodeSeeding`
   moves to the next iteration and seeds its episode.
 
+With ``train(video=...)`` only, :class:`EpisodeVideo` is registered too,
+before :class:`EpisodeMetrics`: at ``setup`` it switches its frame capture on
+if the first episode is to be recorded, at ``batch_process`` it takes the
+episode's frames, and at ``post_steps_log`` it writes the video (the time
+counts in the row's ``log_time``) and switches the capture on or off for the
+next episode. It draws no random number.
+
 A user hook passed to ``train(hooks=...)`` is registered after these, so at
 each op it runs after them. What it does up to ``post_steps`` is in the
 iteration's checkpoint (its ``state_dict()``, under ``"hooks"``); at
@@ -37,7 +44,7 @@ import math
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Mapping
+from typing import Any, Callable, Iterable, Mapping, Sequence
 
 import torch
 from tensordict import TensorDictBase
@@ -48,11 +55,12 @@ from ..analysis import prediction_errors
 from ..gates import ReplanGate
 from ..models.train import BootstrapBatches, evaluate, split_holdout
 from ..tasks.base import Preset
+from ..video import FrameCapture, log_clip, write_clip
 from .checkpoint import CheckpointError, save_checkpoint, td_from_plain, td_to_plain
 
 __all__ = [
     "RunContext", "RunHook", "ModelFit", "StoreTransitions", "EpisodeSeeding", "EpisodeMetrics",
-    "Checkpointing", "GateRefresh", "METRICS", "TRANSITION_KEYS",
+    "Checkpointing", "GateRefresh", "EpisodeVideo", "METRICS", "TRANSITION_KEYS",
 ]
 
 TRANSITION_KEYS = ("observation", "action", ("next", "observation"), ("next", "reward"))
@@ -348,6 +356,97 @@ class EpisodeMetrics(RunHook):
         row["wall_time"] = time.perf_counter() - self._t0
         for k in METRICS:
             row.setdefault(k, float("nan"))
+
+
+class EpisodeVideo(RunHook):
+    """Records chosen episodes of the run as videos, the gate's replans marked (:mod:`torchrl_aui.video`).
+
+    :meth:`register` appends a :class:`~torchrl_aui.video.FrameCapture`,
+    switched off, to the env, which must render (``train(video=...)`` builds
+    the collector's env with ``render_mode="rgb_array"``). The capture is on
+    only during the episodes that :meth:`wants`; after each, its video goes to
+    ``directory/iteration<NNN>.<format>`` (:func:`~torchrl_aui.video.write_clip`,
+    one file per format) and the path to :attr:`paths`. With ``log_video`` the
+    trainer's TorchRL logger gets it too (:func:`~torchrl_aui.video.log_clip`:
+    a ``torchrl.record.VideoRecorder``, tag ``"episode"``, step the
+    iteration). The random episode (iteration 0) gets no marks.
+
+    Rendering reads the simulator and draws no random number: the episodes,
+    the model and the checkpoints are the same with and without the hook.
+
+    Ops: ``setup`` (:meth:`arm`), ``batch_process`` (:meth:`collected`: the
+    episode's clip), ``post_steps_log`` (:meth:`save`: writes it, then arms
+    the capture for the next iteration).
+
+    Args:
+        ctx: the run context (the iteration).
+        directory: where the videos go.
+        every: an int ``k >= 1``: record the planner iterations ``k``, ``2k``,
+            ... and ``last``; or the iterations to record (0: the random one).
+        last: the run's last iteration, recorded whatever ``k``; ``None``: none.
+        fps: frames per second of the videos (default: the env's ``render_fps``).
+        formats: file formats, ``"mp4"``, ``"gif"`` (default
+            :func:`~torchrl_aui.video.default_formats`).
+        mark_replans: draw the marks of :func:`~torchrl_aui.video.mark_frames`.
+        log_video: also send each video to the trainer's logger.
+        env: the env to record; ``None``: the trainer's collector env, taken in :meth:`register`.
+    """
+
+    ops = (("setup", "arm"), ("batch_process", "collected"), ("post_steps_log", "save"))
+
+    def __init__(self, ctx: RunContext, directory: str | Path, every: int | Iterable[int], *, last: int | None = None,
+                 fps: float | None = None, formats: Sequence[str] | None = None, mark_replans: bool = True,
+                 log_video: bool = False, env=None):
+        if isinstance(every, bool) or (isinstance(every, int) and every < 1):
+            raise ValueError(f"video: an int k >= 1 (every k-th planner episode) or a list of iterations, "
+                             f"got {every!r}")
+        if not isinstance(every, int):
+            every = sorted({int(i) for i in every})
+            if not every or every[0] < 0:
+                raise ValueError(f"video: the iterations to record must be >= 0, at least one, got {every!r}")
+        self.ctx, self.directory, self.every, self.last = ctx, Path(directory), every, last
+        self.fps, self.formats, self.mark_replans, self.log_video = fps, formats, mark_replans, log_video
+        self.env, self.logger = env, None
+        self.capture = FrameCapture(enabled=False)
+        self.paths: list[Path] = []
+        self._clip = self._iteration = None
+
+    def wants(self, iteration: int) -> bool:
+        """Whether iteration ``iteration`` is recorded."""
+        if isinstance(self.every, int):
+            return iteration >= 1 and (iteration % self.every == 0 or iteration == self.last)
+        return iteration in self.every
+
+    def register(self, trainer: Trainer, name: str) -> None:
+        if self.env is None:
+            self.env = trainer.collector.env
+        self.env.append_transform(self.capture)
+        if self.log_video:
+            self.logger = trainer.logger
+        super().register(trainer, name)
+
+    def arm(self) -> None:
+        """Switches the capture on for iteration ``ctx.iteration`` if it is to be recorded, else off."""
+        self.capture.switch(self.wants(self.ctx.iteration))
+
+    def collected(self, batch: TensorDictBase) -> TensorDictBase:
+        """Takes the clip of the episode just collected (iteration ``ctx.iteration``), if it was recorded."""
+        self._iteration = self.ctx.iteration
+        self._clip = self.capture.take() if self.capture.enabled else None
+        return batch
+
+    def save(self, batch=None) -> None:
+        """Writes the clip taken by :meth:`collected`; switches the capture on or off for the next iteration."""
+        clip, iteration = self._clip, self._iteration
+        self._clip = None
+        if clip is not None:
+            if iteration == 0:
+                clip = clip.without_decisions()
+            self.paths += write_clip(clip, self.directory / f"iteration{iteration:03d}", fps=self.fps,
+                                     mark_replans=self.mark_replans, formats=self.formats)
+            if self.logger is not None:
+                log_clip(self.logger, clip, step=iteration, fps=self.fps, mark_replans=self.mark_replans)
+        self.capture.switch(self.wants(iteration + 1 if iteration is not None else self.ctx.iteration))
 
 
 class Checkpointing(RunHook):

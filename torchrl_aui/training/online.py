@@ -33,7 +33,8 @@ from ..tasks.base import Preset, Task, check_task_horizon, get_task, make_env
 from .accounting import StepTimer
 from .checkpoint import CheckpointError, load_checkpoint, td_from_plain
 from .hooks import (
-    METRICS, Checkpointing, EpisodeMetrics, EpisodeSeeding, GateRefresh, ModelFit, RunContext, StoreTransitions,
+    METRICS, Checkpointing, EpisodeMetrics, EpisodeSeeding, EpisodeVideo, GateRefresh, ModelFit, RunContext,
+    StoreTransitions,
 )
 
 __all__ = ["train", "load_pretrained", "RunResult", "METRICS"]
@@ -68,6 +69,7 @@ def train(
     device: str | torch.device = "cpu",
     progress: bool = True,
     hooks: Sequence[TrainerHookBase] = (),
+    video: int | Sequence[int] | None = None,
     **preset_overrides,
 ) -> RunResult:
     """Trains PETS (or a gated planner) from scratch, one episode per iteration.
@@ -90,7 +92,7 @@ def train(
     :class:`~torchrl_aui.training.CheckpointError` listing every differing
     field with its checkpoint and its new value. ``episodes`` may differ
     (a resume with more episodes extends the run); ``out_dir``, ``logger``,
-    ``progress`` and ``hooks`` do not define the run.
+    ``progress``, ``hooks`` and ``video`` do not define the run.
 
     Args:
         task, preset: registry names or objects.
@@ -117,6 +119,16 @@ def train(
             op runs), ``name`` being its class name (``_2``, ``_3``... for
             repeats). Their ``state_dict()`` is saved in every checkpoint
             and restored on resume.
+        video: record episodes as videos in ``out_dir/videos/iteration<NNN>.mp4``
+            (``.gif`` without the ``video`` extra; :mod:`torchrl_aui.video`), each
+            step where the gate replans marked: an int ``k`` records every
+            ``k``-th planner episode (iterations ``k``, ``2k``, ...) and the
+            last one; a list records those iterations (0: the random episode).
+            The env is then built with ``render_mode="rgb_array"`` and an
+            :class:`~torchrl_aui.training.hooks.EpisodeVideo` hook renders the
+            recorded episodes only; rendering draws no random number, so the
+            run is the same as without video. ``None`` (default): no
+            rendering and nothing added to the env.
         preset_overrides: fields of the preset to replace (``population=50``...).
 
     Returns:
@@ -142,6 +154,8 @@ def train(
     record = {"task": task.name, "preset": dataclasses.asdict(preset), "seed": seed, "run": run,
               "overrides": dict(preset_overrides)}
     named = _builtin_hooks(ctx, model, buffer, preset, policy, planner, timer, out_dir, refit_window)
+    if video is not None:
+        named = _with_video(named, EpisodeVideo(ctx, out_dir / "videos", video, last=episodes))
     named.update(_user_hook_names(hooks, named))
     checkpointing = Checkpointing(out_dir / "checkpoint.pt", ctx, model=model, optimizer=optimizer, buffer=buffer,
                                   gate=policy.gate, record=record, hooks=named)
@@ -150,7 +164,8 @@ def train(
         return RunResult(ctx.rows, model, planner, policy, out_dir)
 
     trainer = _make_trainer(task, preset, policy, model, optimizer, timer, device, ctx.iteration, episodes,
-                            logger=_make_logger(logger, out_dir, f"{task.name}_seed{seed}"), progress=progress)
+                            logger=_make_logger(logger, out_dir, f"{task.name}_seed{seed}"), progress=progress,
+                            render=video is not None)
     for name, hook in {"checkpoint": checkpointing, **named}.items():
         hook.register(trainer, name)
     (out_dir / "config.json").write_text(json.dumps(
@@ -195,6 +210,16 @@ def _builtin_hooks(ctx: RunContext, model, buffer: ReplayBuffer, preset: Preset,
     }
 
 
+def _with_video(named: dict[str, TrainerHookBase], hook: EpisodeVideo) -> dict[str, TrainerHookBase]:
+    """``named`` with ``hook`` as ``"video"`` right before ``"metrics"``: the time it takes writing counts as log time."""
+    out = {}
+    for name, other in named.items():
+        if name == "metrics":
+            out["video"] = hook
+        out[name] = other
+    return out
+
+
 def _user_hook_names(hooks: Sequence[TrainerHookBase], taken) -> dict[str, TrainerHookBase]:
     """``hooks`` by class name, with ``_2``, ``_3``... for a name already used.
 
@@ -226,9 +251,12 @@ def _restore(checkpointing: Checkpointing, resume: bool, run: dict) -> None:
 
 
 def _make_trainer(task: Task, preset: Preset, policy: GatedPlanner, model, optimizer, timer: StepTimer, device,
-                  start_iteration: int, episodes: int, *, logger, progress: bool) -> Trainer:
-    """A TorchRL ``Trainer`` over a one-episode-per-batch ``Collector`` for iterations ``start_iteration..episodes``."""
-    env = make_env(task, device=device)
+                  start_iteration: int, episodes: int, *, logger, progress: bool, render: bool = False) -> Trainer:
+    """A TorchRL ``Trainer`` over a one-episode-per-batch ``Collector`` for iterations ``start_iteration..episodes``.
+
+    With ``render`` the env is built with ``render_mode="rgb_array"`` (for :class:`EpisodeVideo`).
+    """
+    env = make_env(task, device=device, **({"render_mode": "rgb_array"} if render else {}))
     check_task_horizon(task, preset, env)
     env = policy.prepare_env(env)
     env.append_transform(timer)
