@@ -29,7 +29,8 @@ from torchrl_aui.experiments import PLANNER_FIELDS, SweepRunner, calibrate_gates
 
 
 def main(argv=None):
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(description=__doc__, allow_abbrev=False,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
     args = calibrate_arguments(parser).parse_args(argv)
     table = calibrate_gates(args.checkpoint, args.gates, args.targets, out=args.out, episodes=args.episodes,
                             iterations=args.iterations, check_episodes=args.check_episodes,

@@ -21,7 +21,8 @@ from torchrl_aui.experiments import PLANNER_FIELDS, SweepRunner, parse_overrides
 
 
 def main(argv=None):
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(description=__doc__, allow_abbrev=False,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
     args = exp1_arguments(parser).parse_args(argv)
     result = run_exp1(args.checkpoint, args.gates, args.seeds, out=args.out, planner=parse_overrides(args.sets, PLANNER_FIELDS),
                       runner=SweepRunner.from_args(args), video_seeds=args.video)

@@ -26,7 +26,8 @@ from torchrl_aui.experiments import SweepRunner, parse_overrides, run_exp2
 
 
 def main(argv=None):
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(description=__doc__, allow_abbrev=False,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
     args = exp2_arguments(parser).parse_args(argv)
     result = run_exp2(args.task, args.gates, args.seeds, preset=args.preset, episodes=args.episodes, out=args.out,
                       overrides=parse_overrides(args.sets, PRESET_FIELDS), runner=SweepRunner.from_args(args))

@@ -21,7 +21,8 @@ from torchrl_aui.experiments import exp2_report
 
 
 def main(argv=None):
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(description=__doc__, allow_abbrev=False,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
     args = report_arguments(parser).parse_args(argv)
     try:
         report = exp2_report(args.runs, args.out, baseline=args.baseline)

@@ -22,7 +22,8 @@ from torchrl_aui.training import train
 
 
 def main(argv=None):
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(description=__doc__, allow_abbrev=False,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
     args = train_arguments(parser).parse_args(argv)
     torch.set_num_threads(args.threads)
     root = Path(args.out or f"runs/{args.task}")

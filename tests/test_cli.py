@@ -44,6 +44,8 @@ def test_seeds_is_a_list_gates_and_set_are_spelled_alike(name):
     assert args.gates == ["baseline", "nskip:n=3"] and args.sets == ["population=20", "elites=4"]
     if name != "calibrate":
         assert build_parser().parse_args([name, *required, "--seeds", "10"]).seeds == [10]  # seed 10, not 10 seeds
+        with pytest.raises(SystemExit):  # the old singular spelling is not taken for --seeds
+            build_parser().parse_args([name, *required, "--seed", "3"])
 
 
 def test_the_command_is_installed():

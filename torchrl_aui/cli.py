@@ -197,12 +197,16 @@ COMMANDS = {
 
 
 def build_parser() -> argparse.ArgumentParser:
-    """The ``torchrl-aui`` parser with one subparser per :data:`COMMANDS` entry."""
-    parser = argparse.ArgumentParser(prog="torchrl-aui", description=__doc__,
+    """The ``torchrl-aui`` parser with one subparser per :data:`COMMANDS` entry.
+
+    Flags must be spelled out (no abbreviations), so that an old ``--seed 3``
+    or ``--gate X`` is refused rather than read as ``--seeds`` / ``--gates``.
+    """
+    parser = argparse.ArgumentParser(prog="torchrl-aui", description=__doc__, allow_abbrev=False,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for name, (add_arguments, _, help, example) in COMMANDS.items():
-        p = sub.add_parser(name, help=help, description=help, epilog=f"example:\n  {example}",
+        p = sub.add_parser(name, help=help, description=help, epilog=f"example:\n  {example}", allow_abbrev=False,
                            formatter_class=argparse.RawDescriptionHelpFormatter)
         add_arguments(p)
     return parser
