@@ -21,7 +21,7 @@ def threshold_for_rate(scores: torch.Tensor, forced: int, steps: int, target: fl
     ``forced`` steps replan whatever the threshold; the others replan when
     their finite-or-inf ``scores`` exceed it (reach it, if ``strict``). Assumes
     the scores would not move with the threshold, which
-    :func:`calibrate_threshold` corrects by iterating.
+    :func:`~torchrl_aui.experiments.calibrate_threshold` corrects by iterating.
 
     Examples:
         >>> import torch
@@ -49,7 +49,7 @@ def pooled_threshold(points: Iterable[tuple[float, float]], target: float) -> tu
 
     ``points`` are ``(threshold, rate)`` pairs measured on the same
     calibration episodes, e.g. the histories of several
-    :func:`calibrate_threshold` searches of one gate family. A looser
+    :func:`~torchrl_aui.experiments.calibrate_threshold` searches of one gate family. A looser
     threshold never replans more in expectation, but a measured rate can be
     out of order: a threshold that makes an episode fail may replan as often
     as a stricter one that does not. The rates are fitted by a non-increasing
