@@ -12,7 +12,7 @@ ROOT = Path(__file__).resolve().parents[1] / "torchrl_aui"
 # (and its own component). Siblings of one rank must not import each other.
 LAYERS = {
     "keys": 0, "io": 0, "processing": 0,
-    "analysis": 1, "plotting": 1,
+    "analysis": 1, "plotting": 1, "plan_figure": 1,
     "video": 1,
     "models": 2, "tasks": 2,
     "planners": 3,

@@ -17,6 +17,8 @@ from .exp1 import (EPISODE_KEY, TABLE_COLUMNS, Exp1Result, episode_jobs, gate_fa
                    write_figures, write_table)
 from .options import PLANNER_FIELDS, check_log_planner, check_planner, parse_overrides, parse_planner
 from .pretrained import Pretrained, pretrained, pretrained_gate
+from .plan_figure import (RngTape, episode_rollout, plan_against_reality, plan_figure_name, reproject,
+                          score_threshold)
 from .paper import PAPER, PAPER_COLUMNS, SWEEPS
 
 __all__ = [
@@ -77,4 +79,10 @@ __all__ = [
     "PAPER",
     "PAPER_COLUMNS",
     "SWEEPS",
+    "RngTape",
+    "episode_rollout",
+    "plan_against_reality",
+    "plan_figure_name",
+    "reproject",
+    "score_threshold",
 ]
