@@ -9,7 +9,8 @@ words, as an unquoted shell expansion). Each command is parsed by
 ``torchrl_aui.cli.build_parser()`` (``torchrl-aui``), by
 ``torchrl_aui.cli.<command>_arguments`` (``examples/<script>.py``, which take
 the flags of the matching subcommand) or by the script's ``build_parser()``
-(``benchmarks/<script>.py``); its ``--set`` settings must name fields that the
+(``benchmarks/<script>.py``, and examples without a subcommand such as
+``examples/plan_against_reality.py``); its ``--set`` settings must name fields that the
 command accepts, and a single ``--seeds N`` must be ``--seeds 0`` (the old
 scripts read ``--seeds 10`` as a count of ten seeds; a list parser reads it
 as seed 10, so a single seed other than 0 is taken for an unconverted count).
@@ -148,8 +149,8 @@ def skip_reason(command: Command) -> str | None:
 
 
 @functools.cache
-def _benchmark(name: str):
-    return load_script("benchmarks", name)
+def _script(folder: str, name: str):
+    return load_script(folder, name)
 
 
 def _parse(parser: argparse.ArgumentParser, argv: list[str], where: str) -> argparse.Namespace:
@@ -173,8 +174,8 @@ def check(command: Command) -> None:
     elif folder == "examples" and script.removesuffix(".py") in EXAMPLES:
         name = EXAMPLES[script.removesuffix(".py")]
         args = _parse(getattr(cli, f"{name}_arguments")(argparse.ArgumentParser(prog=program)), argv, where)
-    elif folder == "benchmarks" and (ROOT / program).is_file():
-        module = _benchmark(script.removesuffix(".py"))
+    elif folder in ("benchmarks", "examples") and (ROOT / program).is_file():
+        module = _script(folder, script.removesuffix(".py"))
         assert hasattr(module, "build_parser"), f"{where}: {program} has no build_parser()"
         args = _parse(module.build_parser(), argv, where)
         name = None
