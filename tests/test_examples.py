@@ -185,3 +185,12 @@ def test_benchmark_sets_are_checked_before_any_work(capsys):
         with pytest.raises(SystemExit):
             _load_benchmark(name).main(["--checkpoint", "no_such_checkpoint.pt", *extra, "--set", "hidden=3"])
         assert "unknown field 'hidden'" in capsys.readouterr().err, name
+
+
+def test_sweep_scaling_compares_worker_counts_on_the_same_rewards(checkpoint, capsys):
+    results = _load_benchmark("sweep_scaling").main(
+        ["--checkpoint", checkpoint, "--gates", "baseline", "nskip:n=2", "--seeds", "0", "--workers", "1", "2",
+         "--import", "conftest"])  # spawned workers learn the tiny task from conftest
+    assert [(r["workers"], r["episodes"]) for r in results] == [(1, 2), (2, 2)]
+    assert results[0]["speedup"] == 1.0 and results[1]["wall_s"] > 0
+    assert "same per-episode rewards for every worker count" in capsys.readouterr().out
