@@ -2,7 +2,7 @@
 from . import gates, keys
 from .gated import GatedPlanner
 from .models import ProbabilisticEnsemble
-from .planners import CEMPlanner, EnsembleModelEnv, imagine
+from .planners import CEMPlanner, EnsembleModelEnv, ICEMPlanner, imagine
 from .tasks import Preset, Task, get_task, list_tasks, make_env, register_task
 
 __all__ = [
@@ -11,6 +11,7 @@ __all__ = [
     "GatedPlanner",
     "ProbabilisticEnsemble",
     "CEMPlanner",
+    "ICEMPlanner",
     "EnsembleModelEnv",
     "imagine",
     "Preset",

@@ -133,6 +133,20 @@ class ProbabilisticEnsemble(TensorDictModuleBase):
     def device(self) -> torch.device:
         return self.max_logvar.device
 
+    @property
+    def flops_per_row(self) -> int:
+        """Multiply-add FLOPs of one row through one member: ``2 * in * out`` summed over the linear layers.
+
+        Biases, activations, the input standardisation and the log-variance
+        bounds are not counted (they are ``O(width)`` per layer, not
+        ``O(width^2)``). A planner's FLOPs are its ensemble rows times this.
+
+        Examples:
+            >>> ProbabilisticEnsemble(4, 1, ensemble_size=3, hidden=16, num_layers=2).flops_per_row
+            928
+        """
+        return sum(2 * w.shape[1] * w.shape[2] for w in self.weights)
+
     # ------------------------------------------------------------------ tensors
     def features(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         """Un-normalised model input ``[obs_preproc(obs), action]``."""
