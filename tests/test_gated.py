@@ -15,7 +15,7 @@ from torchrl_aui.gated import GATE_STEPS, GatedPlanner
 from torchrl_aui.experiments import calibrate_threshold
 from torchrl_aui.gates import CB, FSA, FUT, NSkip, ReplanGate, pooled_threshold
 from torchrl_aui.models import ProbabilisticEnsemble
-from torchrl_aui.planners import CEMPlanner, EnsembleModelEnv
+from torchrl_aui.planners import CEMPlanner, EnsembleModelEnv, ICEMPlanner
 from torchrl_aui.tasks import get_task
 
 torch.set_num_threads(1)
@@ -67,11 +67,15 @@ def still_model():
     return model
 
 
-def tiny_planner(model=None, horizon=H, particles=2):
+PLANNERS = {"cem": CEMPlanner, "icem": ICEMPlanner}
+both_planners = pytest.mark.parametrize("kind", sorted(PLANNERS))
+
+
+def tiny_planner(model=None, horizon=H, particles=2, kind="cem"):
     model = model if model is not None else ProbabilisticEnsemble(O, A, ensemble_size=2, hidden=8, num_layers=1)
     env = EnsembleModelEnv(model, lambda o, a, n: -n.square().sum(-1), -torch.ones(A), torch.ones(A),
                            particles=particles)
-    return CEMPlanner(env, planning_horizon=horizon, population=8, elites=2, iterations=1)
+    return PLANNERS[kind](env, planning_horizon=horizon, population=8, elites=2, iterations=1)
 
 
 def replans(td):
@@ -80,8 +84,9 @@ def replans(td):
 
 # ------------------------------------------------------------------ N-Skip
 @pytest.mark.parametrize("n", [0, 1, 3, 7])
-def test_nskip_replans_every_n_plus_one_steps(n):
-    gp = GatedPlanner(tiny_planner(), NSkip(n))
+@both_planners
+def test_nskip_replans_every_n_plus_one_steps(n, kind):
+    gp = GatedPlanner(tiny_planner(kind=kind), NSkip(n))
     env = gp.prepare_env(ToyEnv(noise=(0.1, 0.1), lengths=(1000, 1000)))
     td = env.rollout(17, gp)
     period = min(n + 1, H)
@@ -92,8 +97,9 @@ def test_nskip_replans_every_n_plus_one_steps(n):
     assert gp.counters["replans"] == int(want.sum()) and gp.counters["plan_calls"] == int(want[0].sum())
 
 
-def test_nskip0_matches_plain_planner():
-    planner = tiny_planner()
+@both_planners
+def test_nskip0_matches_plain_planner(kind):
+    planner = tiny_planner(kind=kind)
     plain_env = TransformedEnv(ToyEnv(noise=(0.3, 0.3), lengths=(6, 1000)), InitTracker())
     plain_env.append_transform(planner.make_tensordict_primer())
     torch.manual_seed(0)
@@ -108,10 +114,11 @@ def test_nskip0_matches_plain_planner():
 
 
 # -------------------------------------------------------------- collectors
-def test_collector_rows_replan_independently():
+@both_planners
+def test_collector_rows_replan_independently(kind):
     torch.manual_seed(0)
     gate = FSA(0.9).calibrate(torch.linspace(0.0, 0.1, 50))
-    gp = GatedPlanner(tiny_planner(still_model()), gate)
+    gp = GatedPlanner(tiny_planner(still_model(), kind=kind), gate)
     env = gp.prepare_env(ToyEnv())
     collector = Collector(env, gp, frames_per_batch=40, total_frames=40)
     gp.reset_counters()
@@ -131,9 +138,10 @@ def test_collector_rows_replan_independently():
     assert gp.counters["plan_calls"] == int(r.any(0).sum())
 
 
-def test_trusted_rows_keep_their_plan():
+@both_planners
+def test_trusted_rows_keep_their_plan(kind):
     gate = FSA(0.9).calibrate(torch.linspace(0.0, 0.1, 50))
-    gp = GatedPlanner(tiny_planner(still_model()), gate)
+    gp = GatedPlanner(tiny_planner(still_model(), kind=kind), gate)
     td = gp.prepare_env(ToyEnv(lengths=(1000, 1000))).rollout(4, gp)
     plan = td[K.PLAN_ACTION]
     assert torch.equal(plan[0, 1:4], plan[0, :1].expand(3, H, A))
@@ -164,8 +172,9 @@ def make_model_small():
 
 
 # --------------------------------------------------------------- behaviour
-def test_rollout_without_init_tracker_replans_first():
-    gp = GatedPlanner(tiny_planner(), NSkip(2))
+@both_planners
+def test_rollout_without_init_tracker_replans_first(kind):
+    gp = GatedPlanner(tiny_planner(kind=kind), NSkip(2))
     env = TransformedEnv(ToyEnv(lengths=(1000, 1000)), gp.make_tensordict_primer())
     td = env.rollout(4, gp)
     assert replans(td)[:, 0].all() and not replans(td)[:, 1:3].any()
@@ -199,8 +208,9 @@ def test_renamed_keys_end_to_end():
     assert K.PLAN_ACTION not in td.keys(True)
 
 
-def test_batch_shapes():
-    gp = GatedPlanner(tiny_planner(), NSkip(1))
+@both_planners
+def test_batch_shapes(kind):
+    gp = GatedPlanner(tiny_planner(kind=kind), NSkip(1))
     for batch in [(), (1,), (2, 3)]:
         td = TensorDict({"observation": torch.zeros(*batch, O)}, list(batch))
         for _ in range(3):
@@ -219,8 +229,9 @@ class ParityGate(ReplanGate):
         return x > 0, x
 
 
-def test_partial_replan_with_2d_batch():
-    planner = tiny_planner()
+@both_planners
+def test_partial_replan_with_2d_batch(kind):
+    planner = tiny_planner(kind=kind)
     gp = GatedPlanner(planner, ParityGate())
     obs = torch.tensor([[1.0, -1.0, 2.0], [-3.0, 4.0, -5.0]]).unsqueeze(-1).expand(2, 3, O).contiguous()
     td = gp(TensorDict({"observation": obs}, [2, 3]))
@@ -259,8 +270,9 @@ def test_gate_bound_to_another_planner():
         GatedPlanner(tiny_planner(), FUT(1.0, 2, planner=tiny_planner()))
 
 
-def test_counters_split_plan_and_gate():
-    planner = tiny_planner()
+@both_planners
+def test_counters_split_plan_and_gate(kind):
+    planner = tiny_planner(kind=kind)
     gp = GatedPlanner(planner, FUT(1e9, 2))
     td = TensorDict({"observation": torch.zeros(3, O)}, [3])
     planner.reset_counters()
@@ -270,6 +282,8 @@ def test_counters_split_plan_and_gate():
     assert c["plan_calls"] == 1 and c["plan_rows"] == 3
     assert c["plan_model_rows"] == planner.counters["model_rows"]
     assert c["gate_model_rows"] == 2 * 3 * planner.particles * 2
+    assert c["plan_flops"] == planner.counters["flops"] == c["plan_model_rows"] * planner.model.flops_per_row
+    assert c["gate_flops"] == c["gate_model_rows"] * planner.model.flops_per_row > 0
     assert c["time"] >= c["plan_time"] > 0 and gp.replan_rate == pytest.approx(1 / 3)
     gp.reset_counters()
     assert gp.counters["steps"] == 0

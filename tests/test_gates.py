@@ -14,7 +14,7 @@ from torchrl_aui import keys as K
 from torchrl_aui.gates import BICHO, CB, FSA, FUT, NSkip, ReplanGate, ReturnGap, gaussian_kl, make_gate
 from torchrl_aui.gates.calibrate import pooled_threshold, threshold_for_rate
 from torchrl_aui.models import ProbabilisticEnsemble
-from torchrl_aui.planners import CEMPlanner, EnsembleModelEnv
+from torchrl_aui.planners import CEMPlanner, EnsembleModelEnv, ICEMPlanner
 
 torch.set_num_threads(1)
 
@@ -42,10 +42,12 @@ def sum_reward(obs, action, next_obs):
     return next_obs.sum(-1)
 
 
-@pytest.fixture(scope="module")
-def planner():
+@pytest.fixture(scope="module", params=["cem", "icem"])
+def planner(request):
+    """The planner the projection gates are bound to: every gate test runs with CEM and with iCEM."""
     env = EnsembleModelEnv(constant_model(), sum_reward, -torch.ones(A), torch.ones(A), particles=2)
-    return CEMPlanner(env, planning_horizon=H, population=8, elites=2, iterations=1)
+    cls = {"cem": CEMPlanner, "icem": ICEMPlanner}[request.param]
+    return cls(env, planning_horizon=H, population=8, elites=2, iterations=1)
 
 
 def make_td(batch=(3,), steps=None, is_init=None, seed=0):
@@ -126,6 +128,16 @@ class TestContract:
             assert torch.equal(alone[K.GATE_REPLAN][0], full[K.GATE_REPLAN][i])
             torch.testing.assert_close(alone[K.GATE_SCORE][0], full[K.GATE_SCORE][i],
                                        rtol=1e-4, atol=1e-4, equal_nan=True)
+
+    def test_on_the_planners_own_output(self, name, planner):
+        """The gate reads what the planner (CEM or iCEM) writes, a few steps into its plan."""
+        td = planner(TensorDict({K.OBSERVATION: torch.randn(3, O), K.IS_INIT: torch.zeros(3, 1, dtype=torch.bool)},
+                                [3]))
+        td.set(K.PLAN_STEP, torch.tensor([[0], [1], [2]]))
+        td.set(K.OBSERVATION, td.get(K.PLAN_OBS_LOC)[torch.arange(3), td.get(K.PLAN_STEP).squeeze(-1)])
+        out = GATES[name](planner)(td)
+        assert out[K.GATE_REPLAN].shape == (3, 1) and out[K.GATE_SCORE].shape == (3, 1)
+        assert not torch.isnan(out[K.GATE_SCORE]).any()
 
     def test_keys_renamable(self, name, planner):
         renames = {
@@ -484,7 +496,10 @@ def test_projection_counts_model_rows(planner):
     gate = FUT(1.0, 3, planner=planner)
     gate(make_td((3,), steps=[0, 3, H - 1]))
     assert gate.counters["model_rows"] == 2 * planner.particles * 3
+    assert gate.counters["flops"] == gate.counters["model_rows"] * planner.model.flops_per_row
     assert gate.counters["evaluated"] == 2 and gate.counters["rows"] == 3
+    gate.reset_counters()
+    assert gate.counters["flops"] == 0 == gate.counters["model_rows"]
 
 
 def test_projection_uses_custom_particles(planner):

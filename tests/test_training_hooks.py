@@ -125,7 +125,8 @@ class RecordingLogger:
 
 def test_metrics_hook_writes_rows_csv_and_logger(tmp_path):
     totals = dict.fromkeys(["plan_time", "gate_time", "env_time", "plan_calls", "plan_model_rows",
-                            "gate_model_rows", "replans", "nonfinite", "nonfinite_particles"], 0.0)
+                            "gate_model_rows", "replans", "nonfinite", "nonfinite_particles", "plan_flops",
+                            "gate_flops"], 0.0)
     ctx = RunContext(seed=0)
     logger = RecordingLogger()
     hook = EpisodeMetrics(ctx, lambda: totals, tmp_path, logger=logger)

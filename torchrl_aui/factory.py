@@ -3,6 +3,7 @@ from __future__ import annotations
 
 from .models.ensemble import ProbabilisticEnsemble
 from .planners.cem import CEMPlanner
+from .planners.icem import ICEMPlanner
 from .planners.model_env import EnsembleModelEnv
 from .tasks.base import Preset, Task, get_task
 
@@ -34,10 +35,11 @@ def make_model(task: Task | str, preset: Preset | str = "cpu", *, device=None) -
 
 def make_planner(
     task: Task | str, model: ProbabilisticEnsemble, preset: Preset | str = "cpu", **overrides
-) -> CEMPlanner:
-    """The task's CEM planner over ``model`` with the preset's sizes.
+) -> CEMPlanner | ICEMPlanner:
+    """The task's planner over ``model`` with the preset's sizes: CEM or iCEM after ``preset.planner``.
 
-    ``overrides`` replace preset fields (``population``, ``particles``...).
+    ``overrides`` replace preset fields (``population``, ``particles``,
+    ``planner``...).
     """
     task, preset = _resolve(task, preset)
     if overrides:
@@ -52,6 +54,8 @@ def make_planner(
         model, task.reward_fn, low, high, particles=preset.particles,
         termination_fn=task.termination_fn, device=model.device,
     )
-    return CEMPlanner(
-        env, preset.plan_horizon, preset.population, preset.elites, preset.iterations, preset.alpha
-    )
+    sizes = (env, preset.plan_horizon, preset.population, preset.elites, preset.iterations, preset.alpha)
+    if preset.planner == "icem":
+        return ICEMPlanner(*sizes, decay=preset.decay, keep_elites=preset.keep_elites,
+                           noise_beta=preset.noise_beta, execute_best=preset.execute_best)
+    return CEMPlanner(*sizes)

@@ -50,7 +50,10 @@ class GatedPlanner(TensorDictModuleBase):
     (rows acted), ``replans`` (rows replanned), ``forced`` (of which by a
     shared rule), ``plan_calls`` and ``plan_rows`` (planner invocations and
     rows planned), ``plan_model_rows`` / ``gate_model_rows`` (ensemble
-    forward rows spent planning / re-projecting in the gate), ``plan_time``,
+    forward rows spent planning / re-projecting in the gate),
+    ``plan_flops`` / ``gate_flops`` (their FLOPs: rows times the ensemble's
+    :attr:`~torchrl_aui.models.ProbabilisticEnsemble.flops_per_row`; 0 for a
+    planner or gate without a ``"flops"`` counter), ``plan_time``,
     ``gate_time`` and ``time`` (seconds).
 
     Args:
@@ -208,7 +211,7 @@ class GatedPlanner(TensorDictModuleBase):
         self.counters = {
             "steps": 0, "replans": 0, "forced": 0, "plan_calls": 0, "plan_rows": 0,
             "plan_model_rows": 0, "gate_model_rows": 0, "plan_time": 0.0, "gate_time": 0.0,
-            "time": 0.0,
+            "time": 0.0, "plan_flops": 0, "gate_flops": 0,
         }
 
     @property
@@ -221,13 +224,14 @@ class GatedPlanner(TensorDictModuleBase):
     @torch.no_grad()
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         start = time.perf_counter()
-        gate_rows = self.gate.counters["model_rows"]
+        gate_rows, gate_flops = self.gate.counters["model_rows"], self.gate.counters.get("flops", 0)
         decision = self.gate.decide(tensordict)
         self.gate.write(tensordict, decision)
         gate_done = time.perf_counter()
         c = self.counters
         c["gate_time"] += gate_done - start
         c["gate_model_rows"] += self.gate.counters["model_rows"] - gate_rows
+        c["gate_flops"] += self.gate.counters.get("flops", 0) - gate_flops
 
         batch = tensordict.batch_size
         n = tensordict.numel()
@@ -255,7 +259,7 @@ class GatedPlanner(TensorDictModuleBase):
     def _replan(self, td: TensorDictBase, replan: torch.Tensor, num: int, n: int) -> None:
         planner = self.planner
         counters = planner.counters
-        rows_before = counters["model_rows"]
+        rows_before, flops_before = counters["model_rows"], counters.get("flops", 0)
         if num == n:
             planner(td)
         else:
@@ -277,3 +281,4 @@ class GatedPlanner(TensorDictModuleBase):
         self.counters["plan_calls"] += 1
         self.counters["plan_rows"] += num
         self.counters["plan_model_rows"] += counters["model_rows"] - rows_before
+        self.counters["plan_flops"] += counters.get("flops", 0) - flops_before

@@ -151,7 +151,8 @@ def _episode_fields(td: TensorDictBase, policy: GatedPlanner, horizon: int, wall
     return {
         "reward": float(td["next", "reward"].sum()), "steps": len(replanned), "replans": int(sum(replanned)),
         "i": sum(runs) / len(runs), "wall": wall,
-        **{name: counters[name] for name in ("plan_time", "gate_time", "gate_model_rows", "plan_model_rows")},
+        **{name: counters[name] for name in ("plan_time", "gate_time", "gate_model_rows", "plan_model_rows",
+                                             "plan_flops", "gate_flops")},
         "replanned": "".join("1" if x else "0" for x in replanned), "score": scores,
         "rewards": [round(x, 4) for x in td["next", "reward"].reshape(-1).tolist()],
         "err_sum": err_sum.tolist(), "err_cnt": err_cnt.tolist(),

@@ -7,11 +7,14 @@ from typing import Any, Iterable, Mapping, Sequence
 
 from ..gates.registry import parse_value
 from ..io import read_jsonl
+from ..tasks.base import PLANNERS
 
 __all__ = ["PLANNER_FIELDS", "check_planner", "parse_planner", "parse_overrides", "check_log_planner"]
 
-PLANNER_FIELDS = ("plan_horizon", "population", "elites", "iterations", "alpha", "particles")
-"""The preset fields that ``planner`` overrides may change."""
+PLANNER_FIELDS = ("plan_horizon", "population", "elites", "iterations", "alpha", "particles", "planner", "decay",
+                  "keep_elites", "noise_beta", "execute_best")
+"""The preset fields that ``planner`` overrides may change: the sizes, and the planner (``planner=icem``) with
+iCEM's options (see :class:`~torchrl_aui.tasks.Preset`)."""
 
 
 def _value(text: str):
@@ -70,12 +73,16 @@ def check_planner(planner: Mapping[str, Any] | None) -> dict:
     """``planner`` as a dict of planner-size overrides, its fields checked against :data:`PLANNER_FIELDS`.
 
     Raises:
-        ValueError: a field that is not a planner size, or a value that is
-            not a number.
+        ValueError: a field that is not a planner field, ``planner`` not a
+            planner's name (:data:`~torchrl_aui.tasks.base.PLANNERS`),
+            ``execute_best`` not a boolean, or another value that is not a
+            number.
 
     Examples:
         >>> check_planner({"population": 400, "alpha": 0.1})
         {'population': 400, 'alpha': 0.1}
+        >>> check_planner({"planner": "icem", "decay": 1.25, "execute_best": True})
+        {'planner': 'icem', 'decay': 1.25, 'execute_best': True}
         >>> check_planner({"hidden": 3})  # doctest: +ELLIPSIS
         Traceback (most recent call last):
         ...
@@ -86,7 +93,13 @@ def check_planner(planner: Mapping[str, Any] | None) -> dict:
     if unknown:
         raise ValueError(f"unknown planner field(s) {unknown}; known: {', '.join(PLANNER_FIELDS)}")
     for key, value in planner.items():
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
+        if key == "planner":
+            if value not in PLANNERS:
+                raise ValueError(f"planner field 'planner' must be one of {list(PLANNERS)}, got {value!r}")
+        elif key == "execute_best":
+            if not isinstance(value, bool):
+                raise ValueError(f"planner field 'execute_best' must be true or false, got {value!r}")
+        elif isinstance(value, bool) or not isinstance(value, (int, float)):
             raise ValueError(f"planner field {key!r} must be a number, got {value!r}")
     return planner
 

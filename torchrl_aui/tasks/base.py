@@ -23,6 +23,7 @@ __all__ = [
     "PETS_DECAYS_3X200",
     "PETS_DECAYS_4X200",
     "DECAYS_3X200",
+    "PLANNERS",
     "Preset",
     "Task",
     "register_task",
@@ -40,6 +41,9 @@ PETS_DECAYS_3X200 = (2.5e-4, 5e-4, 5e-4, 7.5e-4)  # Pusher
 PETS_DECAYS_4X200 = (2.5e-5, 5e-5, 7.5e-5, 7.5e-5, 1e-4)  # Reacher, HalfCheetah
 DECAYS_3X200 = (2.5e-5, 5e-5, 7.5e-5, 1e-4)  # the 4x200 decays for a 3x200 cpu-sized net
 
+
+PLANNERS = ("cem", "icem")
+"""The values of :attr:`Preset.planner`."""
 
 _INTEGER_FIELDS = {"task_horizon": 1, "plan_horizon": 1, "population": 1, "elites": 1, "iterations": 1,
                    "particles": 1, "ensemble_size": 1, "hidden": 1, "num_layers": 1, "epochs": 0,
@@ -68,6 +72,14 @@ class Preset:
     steps. An env that terminates early (``gym_invertedpendulum``) is reset
     within the batch, so its row then holds several short episodes.
     ``plan_horizon`` is the planner's look-ahead ``H``.
+
+    ``planner`` picks the planner that :func:`~torchrl_aui.factory.make_planner`
+    builds: ``"cem"`` (:class:`~torchrl_aui.planners.CEMPlanner`) or
+    ``"icem"`` (:class:`~torchrl_aui.planners.ICEMPlanner`, which also reads
+    ``decay``, ``keep_elites``, ``noise_beta`` and ``execute_best``, defaults
+    from the iCEM paper; CEM ignores them). They are flat fields, like the
+    CEM sizes, so that ``--set planner=icem,decay=1.25`` and a checkpoint's
+    preset record need nothing new.
     """
 
     task_horizon: int
@@ -86,6 +98,11 @@ class Preset:
     batch_size: int = 32
     holdout_ratio: float = 0.1
     online_episodes: int = 15
+    planner: str = "cem"
+    decay: float = 1.25
+    keep_elites: float = 0.3
+    noise_beta: float = 2.0
+    execute_best: bool = False
 
     def __post_init__(self):
         for name, least in _INTEGER_FIELDS.items():
@@ -102,11 +119,24 @@ class Preset:
             if not ok or (name == "lr" and value == 0):
                 rule = "a finite number > 0" if name == "lr" else f"in [{low:g}, {high:g})"
                 raise ValueError(f"Preset: {name} must be {rule}, got {value!r}")
+        self._check_planner_fields()
         if len(self.weight_decays) != self.num_layers + 1:
             raise ValueError(
                 f"weight_decays needs num_layers + 1 = {self.num_layers + 1} values "
                 f"(one per linear layer), got {len(self.weight_decays)}"
             )
+
+    def _check_planner_fields(self) -> None:
+        if self.planner not in PLANNERS:
+            raise ValueError(f"Preset: planner must be one of {list(PLANNERS)}, got {self.planner!r}")
+        for name, low, high in (("decay", 1.0, math.inf), ("keep_elites", 0.0, 1.0), ("noise_beta", 0.0, math.inf)):
+            value = getattr(self, name)
+            ok = isinstance(value, numbers.Real) and not isinstance(value, bool) and low <= value <= high
+            if not ok or not math.isfinite(value):
+                rule = f"a finite number >= {low:g}" if high == math.inf else f"in [{low:g}, {high:g}]"
+                raise ValueError(f"Preset: {name} must be {rule}, got {value!r}")
+        if not isinstance(self.execute_best, bool):
+            raise ValueError(f"Preset: execute_best must be True or False, got {self.execute_best!r}")
 
     def replace(self, **changes) -> "Preset":
         """A copy with some fields changed (validated again)."""

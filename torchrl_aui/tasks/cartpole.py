@@ -83,6 +83,21 @@ CARTPOLE = register_task(
                 weight_decays=PETS_DECAYS_3X500, epochs=5,
                 online_episodes=15,
             ),
+            # iCEM (Pinneri et al. 2020) on the cpu / large models: 100 candidates decaying by 1.25 over 3
+            # iterations, 10 elites (3 kept), colored noise beta 2: 254 candidates per plan against CEM's
+            # 300 (cpu) and 1000 (large)
+            "icem_cpu": Preset(
+                task_horizon=200, plan_horizon=25, population=100, elites=10,
+                iterations=3, particles=5, hidden=200, num_layers=3,
+                weight_decays=PETS_DECAYS_3X500, epochs=5,
+                online_episodes=15, planner="icem",
+            ),
+            "icem_large": Preset(
+                task_horizon=200, plan_horizon=25, population=100, elites=10,
+                iterations=3, particles=10, hidden=200, num_layers=3,
+                weight_decays=PETS_DECAYS_3X500, epochs=5,
+                online_episodes=15, planner="icem",
+            ),
         },
     )
 )

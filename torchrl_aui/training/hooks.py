@@ -70,6 +70,7 @@ METRICS = (
     "plan_time", "gate_time", "env_time", "other_time", "train_time", "log_time", "episode_time",
     "iteration_time", "wall_time", "train_nll", "holdout_nll", "train_mse", "holdout_mse",
     "plan_calls", "plan_model_rows", "gate_model_rows", "nonfinite", "nonfinite_particles",
+    "plan_flops", "gate_flops",
 )
 """Columns of ``metrics.csv``: one row per collected episode (iteration 0 is the random one).
 
@@ -83,10 +84,14 @@ counts the episode's imagined particles whose return was NaN or inf (left
 out of their candidates' means) and ``nonfinite`` its candidates without a
 finite particle (ranked last), both over every CEM iteration (see
 :class:`~torchrl_aui.planners.CEMPlanner`); the TorchRL logger gets them
-too."""
+too. ``plan_model_rows``/``gate_model_rows`` count the ensemble rows the
+episode's planning and gate re-projections ran, ``plan_flops``/``gate_flops``
+their FLOPs (rows times
+:attr:`~torchrl_aui.models.ProbabilisticEnsemble.flops_per_row`): unlike the
+times, they compare across machines."""
 
 COUNTERS = ("plan_time", "gate_time", "env_time", "plan_calls", "plan_model_rows", "gate_model_rows",
-            "replans", "nonfinite", "nonfinite_particles")
+            "replans", "nonfinite", "nonfinite_particles", "plan_flops", "gate_flops")
 """The running totals :class:`EpisodeMetrics` reads from its ``counters`` callable; a row holds their increase."""
 
 
@@ -325,7 +330,7 @@ class EpisodeMetrics(RunHook):
             "other_time": self._episode_time - d["plan_time"] - d["gate_time"] - d["env_time"],
             "train_time": self._t_log - self._batch_start, "episode_time": self._episode_time,
             **{k: d[k] for k in ("plan_calls", "plan_model_rows", "gate_model_rows", "nonfinite",
-                                 "nonfinite_particles")},
+                                 "nonfinite_particles", "plan_flops", "gate_flops")},
             **self.ctx.fit_metrics,
         }
         self.ctx.rows.append(row)

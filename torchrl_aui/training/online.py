@@ -285,7 +285,8 @@ def _episode_counters(policy: GatedPlanner, planner: CEMPlanner, timer: StepTime
     return {"plan_time": c["plan_time"], "gate_time": c["gate_time"], "plan_calls": c["plan_calls"],
             "plan_model_rows": c["plan_model_rows"], "gate_model_rows": c["gate_model_rows"],
             "replans": c["replans"], "nonfinite": planner.counters["nonfinite"],
-            "nonfinite_particles": planner.counters["nonfinite_particles"], "env_time": timer.seconds}
+            "nonfinite_particles": planner.counters["nonfinite_particles"], "env_time": timer.seconds,
+            "plan_flops": c["plan_flops"], "gate_flops": c["gate_flops"]}
 
 
 def _make_logger(kind: str | None, out_dir: Path, name: str):
@@ -318,7 +319,9 @@ def _check_same_run(path: Path, ckpt: dict, run: dict) -> None:
     """Raises one :class:`CheckpointError` listing every field where ``run`` differs from the checkpoint's.
 
     A checkpoint written before the whole run was recorded has only its
-    task, seed and preset checked.
+    task, seed and preset checked. A preset field the checkpoint lacks (one
+    added to :class:`~torchrl_aui.tasks.Preset` since, e.g. ``planner``)
+    counts as the same when the run has that field's default.
     """
     stored = ckpt.get("run")
     if stored is not None and "fsa_window" in stored:  # written before the gate lifecycle was on the base class
@@ -331,7 +334,10 @@ def _check_same_run(path: Path, ckpt: dict, run: dict) -> None:
     else:
         names = list(dict.fromkeys([*run, *stored]))
     unset = "(not set)"
-    diffs = [(k, stored.get(k, unset), run.get(k, unset)) for k in names if stored.get(k, unset) != run.get(k, unset)]
+    added = _preset_fields({f.name: f.default for f in dataclasses.fields(Preset)
+                            if f.default is not dataclasses.MISSING})
+    diffs = [(k, stored.get(k, unset), run.get(k, unset)) for k in names if stored.get(k, unset) != run.get(k, unset)
+             and not (k not in stored and k in added and run.get(k, unset) == added[k])]
     if diffs:
         lines = "\n".join(f"  {k}: {old!r} in the checkpoint, {new!r} now" for k, old, new in diffs)
         raise CheckpointError(
