@@ -9,6 +9,12 @@ one interleaved loop (medians over repetitions, after warm-up):
 * ``floor``: the same :meth:`ProbabilisticEnsemble.raw` calls, on the same
   ``[E, rows, in_dim]`` features, that one planner call makes (recorded
   from the untimed first call): the cost of the ensemble forwards alone.
+* ``icem``: :class:`torchrl_aui.planners.ICEMPlanner` with the sizes of
+  ``--icem-set`` (default: the ``icem_large`` sizes of
+  benchmarks/icem_vs_cem.py, population 100 decaying by 1.25 over 3
+  iterations, 10 elites) at the preset's particles and horizon, warm-started
+  like ours (previous plan and elites in the tensordict). Its model FLOPs per
+  plan, and ours, are printed beside the times.
 * ``stock``: ``torchrl.modules.CEMPlanner`` over the same
   :class:`~torchrl_aui.planners.EnsembleModelEnv` (particles in the
   observation) with the same population, elites, horizon, iterations and
@@ -46,10 +52,14 @@ from torchrl.modules import CEMPlanner as StockCEMPlanner
 
 from torchrl_aui.factory import make_model, make_planner
 from torchrl_aui.planners import CEMPlanner, EnsembleModelEnv, imagine
-from torchrl_aui.planners import cem as cem_module
+from torchrl_aui.experiments import parse_overrides
+from torchrl_aui.experiments.options import PLANNER_FIELDS
+from torchrl_aui.planners import base as base_module
 from torchrl_aui.tasks.base import get_task
 
 DEFAULT_REPS = {"cpu": 15, "paper": 2}
+ICEM_SIZES = {"planner": "icem", "population": 100, "elites": 10, "iterations": 3, "decay": 1.25,
+              "keep_elites": 0.3, "noise_beta": 2.0}
 FORWARD_FRACTION_TARGETS = {"cpu": 0.70, "paper": 0.85}
 
 
@@ -183,16 +193,16 @@ def breakdown(planner: CEMPlanner, td: TensorDict, reps: int) -> dict:
 
         return timed
 
-    saved = cem_module.imagine
+    saved = base_module.imagine
     model.raw, model.predict = wrap("raw", model.raw), wrap("predict", model.predict)
     planner.optimise = wrap("cem", planner.optimise)
     planner.write_imagination = wrap("write_imagination", planner.write_imagination)
-    cem_module.imagine = wrap("imagine", saved)
+    base_module.imagine = wrap("imagine", saved)
     try:
         for _ in range(reps):
             wrap("total", planner)(td.clone())
     finally:
-        cem_module.imagine = saved
+        base_module.imagine = saved
         del model.raw, model.predict, planner.optimise, planner.write_imagination
     per = {k: v / reps for k, v in acc.items()}
     return {
@@ -205,9 +215,19 @@ def breakdown(planner: CEMPlanner, td: TensorDict, reps: int) -> dict:
     }
 
 
+def _flops_per_plan(planner, td: TensorDict) -> int:
+    """Model FLOPs of one warm-started call ``planner(td)`` (its counters, restored after)."""
+    saved = dict(planner.counters)
+    planner.reset_counters()
+    planner(td.clone())
+    flops = planner.counters["flops"]
+    planner.counters = saved
+    return flops
+
+
 def bench_preset(task, preset_name: str, reps: int, warmup: int, seed: int, stock: bool,
-                 breakdown_reps: int = 0) -> dict:
-    """Interleaved timings of ours, floor and stock for one preset."""
+                 breakdown_reps: int = 0, icem_sizes: dict | None = None) -> dict:
+    """Interleaved timings of ours, floor, icem and stock for one preset (no icem when ``icem_sizes`` is None)."""
     preset = task.preset(preset_name)
     torch.manual_seed(seed)
     model = make_model(task, preset)
@@ -218,6 +238,12 @@ def bench_preset(task, preset_name: str, reps: int, warmup: int, seed: int, stoc
     shapes = [x.shape for x in inputs]
     floor = _floor_fn(model, inputs)
     runs = {"ours": lambda: planner(td.clone()), "floor": floor}
+    flops = {"ours": _flops_per_plan(planner, td)}
+    if icem_sizes is not None:
+        icem = make_planner(task, model, preset, **icem_sizes)
+        icem_td = icem(TensorDict({"observation": obs}, []))
+        runs["icem"] = lambda: icem(icem_td.clone())
+        flops["icem"] = _flops_per_plan(icem, icem_td)
     if stock:
         stock_planner = StockCEMPlanner(
             env, preset.plan_horizon, preset.iterations, preset.population, preset.elites
@@ -230,7 +256,7 @@ def bench_preset(task, preset_name: str, reps: int, warmup: int, seed: int, stoc
 
         runs["stock"] = run_stock
     times = {name: {"wall": [], "cpu": []} for name in runs}
-    actions = {"ours": [], "stock": []}
+    actions = {name: [] for name in ("ours", "icem", "stock") if name in runs}
     names = list(runs)
     for rep in range(warmup + reps):
         for name in names[rep % len(names):] + names[: rep % len(names)]:
@@ -260,6 +286,8 @@ def bench_preset(task, preset_name: str, reps: int, warmup: int, seed: int, stoc
         "warmup": warmup,
         "times": times,
         "actions": {k: [a.tolist() for a in v] for k, v in actions.items()},
+        "flops_per_plan": flops,
+        "icem_sizes": icem_sizes,
     }
     if breakdown_reps:
         result["breakdown_cpu"] = breakdown(planner, td, breakdown_reps)
@@ -273,6 +301,10 @@ def bench_preset(task, preset_name: str, reps: int, warmup: int, seed: int, stoc
             paired = [s / o for s, o in zip(times["stock"][clock], times["ours"][clock])]
             result[f"speedup_{clock}"] = med["stock"] / med["ours"]
             result[f"speedup_{clock}_paired"] = statistics.median(paired)
+        if "icem" in times:
+            paired = [i / o for i, o in zip(times["icem"][clock], times["ours"][clock])]
+            result[f"icem_time_ratio_{clock}"] = med["icem"] / med["ours"]
+            result[f"icem_time_ratio_{clock}_paired"] = statistics.median(paired)
     target = FORWARD_FRACTION_TARGETS.get(preset_name)
     result["targets"] = {
         "forward_fraction": target,
@@ -284,8 +316,8 @@ def bench_preset(task, preset_name: str, reps: int, warmup: int, seed: int, stoc
 
 def _fmt_table(results: list[dict]) -> str:
     lines = [
-        "| preset | clock | ours (s) | floor (s) | stock (s) | floor/ours | stock/ours |",
-        "|---|---|---|---|---|---|---|",
+        "| preset | clock | ours (s) | floor (s) | icem (s) | stock (s) | floor/ours | icem/ours | stock/ours |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     for r in results:
         for clock in ("wall", "cpu"):
@@ -301,9 +333,13 @@ def _fmt_table(results: list[dict]) -> str:
                 f"{r[f'speedup_{clock}']:.2f}x ({r[f'speedup_{clock}_paired']:.2f}x)"
                 if f"speedup_{clock}" in r else "-"
             )
+            icem = (
+                f"{r[f'icem_time_ratio_{clock}']:.2f} ({r[f'icem_time_ratio_{clock}_paired']:.2f})"
+                if f"icem_time_ratio_{clock}" in r else "-"
+            )
             lines.append(
-                f"| {r['preset']} | {clock} | {cell('ours')} | {cell('floor')} | {cell('stock')} "
-                f"| {frac} | {speed} |"
+                f"| {r['preset']} | {clock} | {cell('ours')} | {cell('floor')} | {cell('icem')} | {cell('stock')} "
+                f"| {frac} | {icem} | {speed} |"
             )
     return "\n".join(lines)
 
@@ -320,6 +356,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--no-stock", action="store_true", help="skip TorchRL's CEMPlanner")
     parser.add_argument("--no-check", action="store_true", help="skip the stock-planner checks")
+    parser.add_argument("--no-icem", action="store_true", help="skip the iCEM planner")
+    parser.add_argument("--icem-set", nargs="*", default=[], metavar="KEY=VALUE",
+                        help=f"iCEM fields replacing {ICEM_SIZES} (of {', '.join(PLANNER_FIELDS)})")
     parser.add_argument("--breakdown", action="store_true",
                         help="also time where our plan's time goes (as many plans as --reps)")
     parser.add_argument("--json", default=None, help="also write the results to this file")
@@ -350,10 +389,14 @@ def main(argv=None) -> dict:
     results = []
     for name in args.presets:
         reps = args.reps if args.reps is not None else DEFAULT_REPS.get(name, 5)
+        icem_sizes = None if args.no_icem else {**ICEM_SIZES, **parse_overrides(args.icem_set, PLANNER_FIELDS)}
         r = bench_preset(task, name, reps, args.warmup, args.seed, not args.no_stock,
-                         reps if args.breakdown else 0)
+                         reps if args.breakdown else 0, icem_sizes)
         results.append(r)
         print(f"{name}: {r['sizes']}, {r['raw_calls']} raw calls {r['raw_shapes']}")
+        f = r["flops_per_plan"]
+        print(f"{name}: model FLOPs per plan: ours {f['ours']:.3g}" + (
+            f", icem {f['icem']:.3g} ({f['icem'] / f['ours']:.3f} of ours; {r['icem_sizes']})" if "icem" in f else ""))
         if "breakdown_cpu" in r:
             b = r["breakdown_cpu"]
             print(f"{name}: breakdown (CPU time per plan): " + ", ".join(

@@ -187,7 +187,7 @@ class ProjectionGate(ReplanGate):
         return im
 
     def reset_counters(self) -> None:
-        """Zeroes :attr:`counters`: the base gate's, plus ``flops`` (``model_rows`` times the ensemble's
+        """Zeroes ``counters``: the base gate's, plus ``flops`` (``model_rows`` times the ensemble's
         :attr:`~torchrl_aui.models.ProbabilisticEnsemble.flops_per_row`)."""
         super().reset_counters()
         self.counters["flops"] = 0

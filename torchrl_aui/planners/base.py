@@ -2,7 +2,7 @@
 
 :class:`EnsemblePlannerBase` is the part of :class:`~torchrl_aui.planners.CEMPlanner`
 and :class:`~torchrl_aui.planners.ICEMPlanner` that does not depend on how
-the action sequence is searched: subclasses implement :meth:`EnsemblePlannerBase._search`.
+the action sequence is searched: subclasses implement ``_search``.
 """
 from __future__ import annotations
 
@@ -89,7 +89,7 @@ class EnsemblePlannerBase(MPCPlannerBase):
     It owns what every planner of this library writes and reads (the keys
     of docs/concepts.md, "Keys written by the planner"), the warm start from
     the stored plan, the counters and the final imagined rollout of the
-    plan. A subclass implements :meth:`_search`: from start states and the
+    plan. A subclass implements ``_search``: from start states and the
     warm-started mean, the plan ``[N, H, A]`` and any extra entries to store.
 
     Args:
@@ -155,7 +155,7 @@ class EnsemblePlannerBase(MPCPlannerBase):
         return self.action_spec.space.high
 
     def reset_counters(self) -> None:
-        """Zeroes :attr:`counters`.
+        """Zeroes ``counters``.
 
         They are ``plan_calls``, ``plan_rows`` (rows planned),
         ``model_rows`` (ensemble rows: particles x imagined steps, summed

@@ -217,7 +217,7 @@ class ICEMPlanner(EnsemblePlannerBase):
         """Runs iCEM from ``mean [N, H, A]`` for start states ``obs [N, O]``.
 
         ``stored`` is the previous plan's shifted elites and their valid
-        steps (:meth:`_stored_elites`), or ``None``. Returns the plan (the
+        steps (``_stored_elites``), or ``None``. Returns the plan (the
         final mean, or the best candidate with ``execute_best``) and the
         kept elites ``[N, k, H, A]``.
         """
