@@ -14,6 +14,7 @@ from torchrl_aui.factory import make_planner
 from torchrl_aui.gated import GATE_STEPS, GatedPlanner
 from torchrl_aui.experiments import calibrate_threshold
 from torchrl_aui.gates import CB, FSA, FUT, NSkip, ReplanGate, pooled_threshold
+from torchrl_aui.planners.icem import PLAN_ELITES
 from torchrl_aui.models import ProbabilisticEnsemble
 from torchrl_aui.planners import CEMPlanner, EnsembleModelEnv, ICEMPlanner
 from torchrl_aui.tasks import get_task
@@ -247,6 +248,24 @@ def test_partial_replan_with_2d_batch(kind):
     assert torch.equal(td["action"][keep], first[K.PLAN_ACTION][keep][:, 1])
     assert torch.equal(td["action"][~keep], td[K.PLAN_ACTION][~keep][:, 0])
     assert gp.counters["plan_rows"] == 3 and gp.counters["plan_calls"] == 1
+
+
+@both_planners
+def test_a_sub_batch_replan_gets_the_planners_state_of_its_rows(kind):
+    planner = tiny_planner(kind=kind)
+    gp = GatedPlanner(planner, ParityGate())
+    obs = torch.tensor([[1.0], [-1.0], [-2.0]]).expand(3, O).contiguous()
+    td = gp(TensorDict({"observation": obs}, [3]))
+    before = td.clone()
+    seen = []
+    forward = type(planner).forward
+    planner.forward = lambda sub: seen.append(sub.clone()) or forward(planner, sub)
+    gp(td)
+    (sub,) = seen
+    assert sub.batch_size == (2,)  # the two rows that replan
+    for key in planner.state_keys:  # their plan, step and (iCEM) kept elites, not a cold start
+        assert torch.equal(sub[key], before[key][1:]), key
+    assert (PLAN_ELITES in planner.state_keys) == (kind == "icem")
 
 
 def test_planner_sees_the_stored_step_when_replanning():

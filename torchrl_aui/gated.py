@@ -264,7 +264,7 @@ class GatedPlanner(TensorDictModuleBase):
             planner(td)
         else:
             pkeys = planner.keys
-            reads = (pkeys["observation"], pkeys["is_init"], pkeys["plan_action"], pkeys["plan_step"])
+            reads = (pkeys["observation"], pkeys["is_init"], *planner.state_keys)
             rows = replan.nonzero().squeeze(-1)
             obs = td.get(pkeys["observation"]).reshape(n, -1)
             check_finite_observation(obs, td.batch_size, pkeys["observation"], type(self).__name__, rows)

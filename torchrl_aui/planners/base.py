@@ -133,6 +133,16 @@ class EnsemblePlannerBase(MPCPlannerBase):
     def keys(self) -> dict[str, NestedKey]:
         return dict(self._keys)
 
+    @property
+    def state_keys(self) -> list[NestedKey]:
+        """The entries of its previous call that a planning call reads back: the plan, its step, the extras.
+
+        A caller that plans a sub-batch (:class:`~torchrl_aui.gated.GatedPlanner`)
+        passes these with the observation, so the rows keep their warm start
+        (iCEM its kept elites too).
+        """
+        return [self._keys["plan_action"], self._keys["plan_step"], *(self._keys[k] for k in self._extra)]
+
     def _update_io_keys(self):
         self.in_keys = [self._keys["observation"]]
         self.out_keys = [self.action_key] + [self._keys[k] for k in _WRITTEN + self._extra]
