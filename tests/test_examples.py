@@ -194,3 +194,24 @@ def test_sweep_scaling_compares_worker_counts_on_the_same_rewards(checkpoint, ca
     assert [(r["workers"], r["episodes"]) for r in results] == [(1, 2), (2, 2)]
     assert results[0]["speedup"] == 1.0 and results[1]["wall_s"] > 0
     assert "same per-episode rewards for every worker count" in capsys.readouterr().out
+
+
+def test_compute_frontier_writes_one_row_per_planner_and_gate(checkpoint, tmp_path, capsys):
+    import csv
+
+    bench = _load_benchmark("compute_frontier")
+    assert bench.PLANNERS["icem"]["planner"] == "icem" and bench.PLANNERS["cem"]["population"] == 200
+    out, table, figure = tmp_path / "runs", tmp_path / "frontier.csv", tmp_path / "frontier.png"
+    args = ["--checkpoint", checkpoint, "--seeds", "0", "--gates", "baseline", "nskip:n=2", "--out", str(out),
+            "--csv", str(table), "--figure", str(figure), "--task", "point1d",
+            "--set", "population=8", "elites=2", "iterations=2", "particles=2"]
+    rows = bench.main(args)
+    with open(table) as f:
+        read = list(csv.DictReader(f))
+    assert tuple(read[0]) == bench.COLUMNS
+    assert [(r["planner"], r["gate"]) for r in read] == [(p, g) for p in ("cem", "icem") for g in ("baseline", "nskip:n=2")]
+    assert float(read[0]["flops_ratio_vs_pets_cem"]) == 1.0 and float(read[0]["replan_rate"]) == 1.0
+    assert 0.3 < float(read[1]["replan_rate"]) < 0.4 and float(read[1]["flops_ratio_vs_pets_cem"]) < 1.0
+    assert all(r["task"] == "point1d" and r["seeds"] == "1" for r in read) and figure.stat().st_size > 0
+    assert "goal " in capsys.readouterr().out
+    assert bench.main(args) == rows  # resumed from the logs: nothing run again
