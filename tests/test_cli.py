@@ -102,6 +102,15 @@ def test_train_runs_every_gate_and_seed(tmp_path, capsys):
     assert "NSKIP2 seed 0: best planner episode reward" in capsys.readouterr().out
 
 
+def test_the_example_trainer_is_the_train_command(tmp_path):
+    from conftest import load_script
+
+    load_script("examples", "train").main(["--task", "test_point1d", "--episodes", "1", "--seeds", "2",
+                                           "--logger", "none", "--out", str(tmp_path)])
+    config = json.loads((tmp_path / "seed2" / "config.json").read_text())
+    assert config["seed"] == 2 and config["episodes"] == 1 and (tmp_path / "seed2" / "reward.png").exists()
+
+
 # ----------------------------------------------------------- a gate the library has never seen
 class AgeCap(ReplanGate):
     """Trusts a plan while fewer than ``cap`` of its actions were executed; counts the model updates it sees."""

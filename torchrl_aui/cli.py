@@ -16,7 +16,6 @@ shows an example of each.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import importlib
 import sys
 from pathlib import Path
@@ -24,15 +23,14 @@ from typing import Sequence
 
 import torch
 
-from .experiments import (DEFAULT_GATES, PLANNER_FIELDS, SweepRunner, calibrate_gates, exp2_report, parse_overrides,
-                          run_exp1, run_exp2)
+from .experiments import (DEFAULT_GATES, PLANNER_FIELDS, PRESET_FIELDS, SweepRunner, calibrate_gates, exp2_report,
+                          parse_overrides, run_exp1, run_exp2)
 from .gates import gate_label
-from .tasks import Preset, get_task, list_tasks
+from .tasks import get_task, list_tasks
 
 __all__ = ["main", "build_parser", "COMMANDS", "train_arguments", "exp1_arguments", "exp2_arguments",
            "calibrate_arguments", "report_arguments", "run_command"]
 
-PRESET_FIELDS = tuple(f.name for f in dataclasses.fields(Preset))
 
 
 def _seeds(p: argparse.ArgumentParser, default: list[int]) -> None:

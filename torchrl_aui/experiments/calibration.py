@@ -28,7 +28,7 @@ from ..gated import GatedPlanner
 from ..gates import GATES, ReplanGate, gate_label, make_gate, parse_gate_spec, pooled_threshold, threshold_for_rate
 from ..io import read_jsonl
 from ..tasks import make_env
-from .options import check_log_planner, check_planner
+from .options import check_gate_list, check_log_planner, check_planner
 from .pretrained import pretrained, pretrained_gate
 from .sweep import KEY_FIELD, SweepRunner, job_key
 
@@ -430,11 +430,10 @@ def _positive_int(name: str, value) -> int:
 
 def _calibration_jobs(checkpoint: str, gates: Sequence[str], targets: Sequence[float], episodes: int,
                       iterations: int, check_episodes: int, planner: dict, verbose: bool) -> list[dict]:
-    if isinstance(gates, str) or not gates or not all(isinstance(g, str) for g in gates):
-        raise TypeError(f"gates must be a non-empty list of gate specs, got {gates!r}")
+    gates = check_gate_list(gates)
     if isinstance(targets, (str, int, float)) or not targets:
         raise TypeError(f"targets must be a non-empty list of rates, got {targets!r}")
-    gates, targets = list(gates), list(targets)
+    targets = list(targets)
     for target in targets:
         if isinstance(target, bool) or not isinstance(target, (int, float)) or not 0.0 < target <= 1.0:
             raise ValueError(f"a target rate must be a number in (0, 1], got {target!r}")

@@ -60,10 +60,10 @@ from .. import keys as K
 from ..analysis import EXP1_COLUMNS, exp1_row, prediction_errors, skip_runs
 from ..factory import make_planner
 from ..gated import GatedPlanner
-from ..gates import GATES, gate_label, make_gate, parse_gate_spec
+from ..gates import GATES, gate_label, parse_gate_spec
 from ..tasks import make_env
 from ..video import FrameCapture, video_name, video_paths, write_clip
-from .options import check_log_planner, check_planner
+from .options import check_gate_specs, check_log_planner, check_planner, check_seeds
 from .paper import PAPER, PAPER_COLUMNS, SWEEPS
 from .pretrained import pretrained, pretrained_gate
 from .sweep import SweepRunner
@@ -172,23 +172,6 @@ def episode_jobs(checkpoint: str | os.PathLike, gates: Sequence[str], seeds: Ite
     return [{"checkpoint": path, "spec": spec, "seed": seed, "planner": planner} for spec in gates for seed in seeds]
 
 
-def _check_sweep(gates: Sequence[str], seeds: Iterable[int]) -> list[int]:
-    """Fails early on a bad gate spec or seed; the seeds as a list."""
-    if isinstance(seeds, int):
-        raise TypeError(f"seeds is a list of episode seeds (e.g. range({seeds})), not a count: got {seeds!r}")
-    if isinstance(gates, str) or not gates:
-        raise ValueError(f"gates must be a non-empty list of gate specs, got {gates!r}")
-    twice = sorted({spec for spec in gates if list(gates).count(spec) > 1})
-    if twice:
-        raise ValueError(f"gate spec(s) {twice} are given twice")
-    for spec in gates:
-        make_gate(spec)
-    seeds = list(seeds)
-    if not seeds or len(set(seeds)) != len(seeds) or any(isinstance(s, bool) or not isinstance(s, int) for s in seeds):
-        raise ValueError(f"seeds must be distinct integers, at least one, got {seeds!r}")
-    return seeds
-
-
 def _report(job: dict, record: dict) -> None:
     tqdm.write(f"{record['label']} seed {record['seed']}: reward {record['reward']:.1f}, "
                f"{record['replans']} replans")
@@ -267,7 +250,8 @@ def run_exp1(checkpoint: str | os.PathLike, gates: Sequence[str] | None, seeds: 
         if task not in SWEEPS:
             raise ValueError(f"no default sweep for task {task!r} (there is one for {sorted(SWEEPS)}): pass gates")
         gates = SWEEPS[task]
-    seeds = _check_sweep(gates, seeds)
+    seeds = check_seeds(seeds)
+    check_gate_specs(gates)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     jobs = _with_videos(episode_jobs(checkpoint, gates, seeds, planner), seeds, video_seeds, out / "videos",

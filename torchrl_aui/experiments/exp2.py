@@ -15,7 +15,6 @@ incomplete set of runs and names what is missing.
 from __future__ import annotations
 
 import csv
-import dataclasses
 import json
 import os
 from dataclasses import dataclass
@@ -26,10 +25,10 @@ import numpy as np
 import torch
 
 from ..analysis import EXP2_COLUMNS, MissingRunsError, exp2_row
-from ..gates import gate_label, make_gate
 from ..io import read_json
-from ..tasks import Preset, get_task
+from ..tasks import get_task
 from ..training import train
+from .options import PRESET_FIELDS, check_gate_specs, check_seeds
 from .paper_online import PAPER_ONLINE_COLUMNS, paper_online_row
 from .sweep import SweepRunner
 
@@ -96,31 +95,6 @@ def exp2_job(job: Mapping[str, Any]) -> dict:
             "wall": sum(r["iteration_time"] for r in rows)}
 
 
-def _methods(gates: Sequence[str]) -> dict[str, str]:
-    """``{label: spec}``, refusing unknown or malformed specs and two specs of one label (one run folder)."""
-    if isinstance(gates, str) or not gates or not all(isinstance(g, str) for g in gates):
-        raise TypeError(f"gates must be a non-empty list of gate specs, got {gates!r}")
-    methods: dict[str, str] = {}
-    for spec in gates:
-        make_gate(spec)
-        label = gate_label(spec)
-        if label in methods:
-            raise ValueError(f"gate specs {methods[label]!r} and {spec!r} have the same label {label!r} "
-                             f"(and run folder); give each gate once")
-        methods[label] = spec
-    return methods
-
-
-def _seeds(seeds: Sequence[int]) -> list[int]:
-    if isinstance(seeds, (int, str)) or not seeds:
-        raise TypeError(f"seeds must be a non-empty list of integers, e.g. [0, 1, 2], got {seeds!r}")
-    seeds = list(seeds)
-    bad = [s for s in seeds if isinstance(s, bool) or not isinstance(s, int)]
-    if bad or len(set(seeds)) != len(seeds):
-        raise ValueError(f"seeds must be distinct integers, got {seeds!r}")
-    return seeds
-
-
 def _overrides(task: str, preset: str, overrides: Mapping[str, Any] | None) -> dict:
     """The preset overrides as JSON holds them, after checking that the preset takes them."""
     if not isinstance(task, str) or not isinstance(preset, str):
@@ -128,10 +102,9 @@ def _overrides(task: str, preset: str, overrides: Mapping[str, Any] | None) -> d
                         f"got {task!r} and {preset!r}")
     base = get_task(task).preset(preset)
     overrides = dict(overrides or {})
-    fields = [f.name for f in dataclasses.fields(Preset)]
-    unknown = sorted(set(overrides) - set(fields))
+    unknown = sorted(set(overrides) - set(PRESET_FIELDS))
     if unknown:
-        raise ValueError(f"overrides: unknown preset field(s) {unknown}; accepted: {', '.join(fields)}")
+        raise ValueError(f"overrides: unknown preset field(s) {unknown}; accepted: {', '.join(PRESET_FIELDS)}")
     base.replace(**{k: tuple(v) if isinstance(v, list) else v for k, v in overrides.items()})
     return json.loads(json.dumps(overrides))
 
@@ -180,7 +153,7 @@ def run_exp2(task: str, gates: Sequence[str], seeds: Sequence[int], *, preset: s
             runs of another task, preset or overrides.
         torchrl_aui.experiments.JobError: a run failed; the finished ones stay logged.
     """
-    methods, seeds = _methods(gates), _seeds(seeds)
+    methods, seeds = check_gate_specs(gates), check_seeds(seeds)
     if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes < 1:
         raise ValueError(f"episodes must be an integer >= 1, got {episodes!r}")
     experiment = {"task": task, "preset": preset, "episodes": episodes, "seeds": seeds, "methods": methods,

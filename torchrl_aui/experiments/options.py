@@ -1,15 +1,21 @@
-"""What every experiment's command line and jobs share: planner-size overrides and the ``--set`` syntax."""
+"""What every experiment's command line and jobs share: seeds, gate specs, planner and preset overrides."""
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 from typing import Any, Iterable, Mapping, Sequence
 
+from ..gates import gate_label, make_gate
 from ..gates.registry import parse_value
 from ..io import read_jsonl
-from ..tasks.base import PLANNERS
+from ..tasks.base import PLANNERS, Preset
 
-__all__ = ["PLANNER_FIELDS", "check_planner", "parse_planner", "parse_overrides", "check_log_planner"]
+__all__ = ["PLANNER_FIELDS", "PRESET_FIELDS", "check_planner", "parse_planner", "parse_overrides",
+           "check_log_planner", "check_seeds", "check_gate_list", "check_gate_specs"]
+
+PRESET_FIELDS = tuple(f.name for f in dataclasses.fields(Preset))
+"""Every field of :class:`~torchrl_aui.tasks.Preset`: what training's ``--set`` (and ``overrides``) may change."""
 
 PLANNER_FIELDS = ("plan_horizon", "population", "elites", "iterations", "alpha", "particles", "planner", "decay",
                   "keep_elites", "noise_beta", "execute_best")
@@ -128,3 +134,52 @@ def check_log_planner(log: str | os.PathLike, planner: Mapping[str, Any]) -> Non
     if other:
         raise ValueError(f"{log} holds records of another planner config ({', '.join(sorted(other))}) than "
                          f"{_canonical(planner)}; use another out folder")
+
+
+def check_seeds(seeds: Iterable[int]) -> list[int]:
+    """``seeds`` as a list: at least one, distinct integers. A number (a count of seeds) is refused.
+
+    Examples:
+        >>> check_seeds(range(3))
+        [0, 1, 2]
+        >>> check_seeds(3)
+        Traceback (most recent call last):
+        ...
+        TypeError: seeds must be a non-empty list of integers, e.g. [0, 1, 2], got 3 (a list of seeds, not a count)
+    """
+    listed = [] if isinstance(seeds, (int, str)) else list(seeds)
+    if not listed:
+        hint = " (a list of seeds, not a count)" if isinstance(seeds, int) else ""
+        raise TypeError(f"seeds must be a non-empty list of integers, e.g. [0, 1, 2], got {seeds!r}{hint}")
+    if any(isinstance(s, bool) or not isinstance(s, int) for s in listed) or len(set(listed)) != len(listed):
+        raise ValueError(f"seeds must be distinct integers, got {listed!r}")
+    return listed
+
+
+def check_gate_list(gates: Sequence[str]) -> list[str]:
+    """``gates`` as a list, or a TypeError unless it is a non-empty list of spec texts."""
+    if isinstance(gates, str) or not gates or not all(isinstance(g, str) for g in gates):
+        raise TypeError(f"gates must be a non-empty list of gate specs, got {gates!r}")
+    return list(gates)
+
+
+def check_gate_specs(gates: Sequence[str]) -> dict[str, str]:
+    """``{label: spec}`` of gate specs that each build (:func:`~torchrl_aui.gates.make_gate`), no two of one label.
+
+    The label names a table row and a run folder, so two specs of one label
+    (the same spec twice, or ``baseline`` and ``nskip:n=0``) are refused.
+
+    Examples:
+        >>> check_gate_specs(["baseline", "nskip:n=3"])
+        {'Baseline': 'baseline', 'NSKIP3': 'nskip:n=3'}
+    """
+    methods: dict[str, str] = {}
+    for spec in check_gate_list(gates):
+        make_gate(spec)
+        label = gate_label(spec)
+        if label in methods:
+            twice = f"{[spec]} are given twice: " if methods[label] == spec else ""
+            raise ValueError(f"gate spec(s) {twice}{methods[label]!r} and {spec!r} have the same label {label!r} "
+                             f"(one table row, one run folder); give each gate once")
+        methods[label] = spec
+    return methods

@@ -233,6 +233,10 @@ class EnsemblePlannerBase(MPCPlannerBase):
         shifted, valid = self._shift(td, prev.to(mid))
         return torch.where(valid.unsqueeze(-1), shifted, mid)
 
+    def _initial_var(self, mean: torch.Tensor) -> torch.Tensor:
+        """The search's first sampling variance, ``(high - low)^2 / 16`` per action dim, shaped like ``mean``."""
+        return ((self.action_high - self.action_low) ** 2 / 16).expand_as(mean).clone()
+
     # -------------------------------------------------------------- planning
     def _search(self, td: TensorDictBase, obs: torch.Tensor, mean: torch.Tensor) -> tuple[torch.Tensor, dict]:
         """The plan ``[n, H, A]`` from ``obs [n, O]`` and the warm-started ``mean``, and extra entries to write.

@@ -93,7 +93,7 @@ class CEMPlanner(EnsemblePlannerBase):
     def optimise(self, obs: torch.Tensor, mean: torch.Tensor) -> torch.Tensor:
         """Runs CEM from ``mean [N, H, A]`` for start states ``obs [N, O]``; returns the final mean."""
         low, high = self.action_low, self.action_high
-        var = ((high - low) ** 2 / 16).expand_as(mean).clone()
+        var = self._initial_var(mean)
         n, H, A = mean.shape
         noise = mean.new_empty(n, self.population, H, A)
         for _ in range(self.iterations):

@@ -223,7 +223,7 @@ class ICEMPlanner(EnsemblePlannerBase):
         """
         n, H, A = mean.shape
         k = self.kept
-        var = ((self.action_high - self.action_low) ** 2 / 16).expand_as(mean).clone()
+        var = self._initial_var(mean)
         best, best_return = mean.clone(), mean.new_full((n,), -math.inf)
         kept = None
         if stored is not None:
