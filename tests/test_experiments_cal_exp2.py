@@ -155,6 +155,9 @@ def test_run_exp2_and_its_report(exp2_runs, tmp_path, monkeypatch):
     assert isinstance(report, Exp2Report) and [r["Method"] for r in report.rows] == ["Baseline", "NSKIP2"]
     assert report.row("Baseline")["compute vs baseline"] == 1.0
     assert report.row("NSKIP2")["RcPer"] == pytest.approx(1 / 3)
+    base_flops = report.row("Baseline")["FLOPs per episode"]
+    assert base_flops > 0 and report.row("Baseline")["FLOPs vs baseline"] == 1.0
+    assert 0 < report.row("NSKIP2")["FLOPs vs baseline"] < 1  # one plan in three
     lines = report.table_md.read_text().splitlines()
     assert lines[0].startswith("test_point1d, preset cpu, epochs=2, 1 planner episodes, seeds [0]; baseline mean")
     assert len(lines) == 4 + 2 and lines[4].startswith("| Baseline | ")

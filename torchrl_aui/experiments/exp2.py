@@ -41,8 +41,8 @@ DEFAULT_GATES = ("baseline", "nskip:n=3", "nskip:n=4", "fut:beta=4,lookahead=1",
 RUNS_KEY = ("gate", "seed", "episodes")
 """What identifies a run in ``runs.jsonl``: a rerun with more episodes continues every run from its checkpoint."""
 
-EXP2_REPORT_COLUMNS = ("Method", *EXP2_COLUMNS, "plan vs baseline", "compute vs baseline", "Rw / baseline",
-                       *PAPER_ONLINE_COLUMNS)
+EXP2_REPORT_COLUMNS = ("Method", *EXP2_COLUMNS, "plan vs baseline", "compute vs baseline", "FLOPs per episode",
+                       "FLOPs vs baseline", "Rw / baseline", *PAPER_ONLINE_COLUMNS)
 """The columns of the report's table."""
 
 _SETTING = ("task", "preset", "overrides")
@@ -222,6 +222,15 @@ def _model_rows(by_seed: Mapping[int, Sequence[Mapping]]) -> float:
                           for rows in by_seed.values()]))
 
 
+def _flops_per_episode(by_seed: Mapping[int, Sequence[Mapping]]) -> float | None:
+    """Model FLOPs of planning and gating per planner episode, over the seeds (``None`` for runs logged
+    before ``metrics.csv`` counted them)."""
+    if any("plan_flops" not in rows[0] for rows in by_seed.values()):
+        return None
+    return float(np.mean([np.mean([r["plan_flops"] + r["gate_flops"] for r in rows[1:]])
+                          for rows in by_seed.values()]))
+
+
 def exp2_table(runs: Mapping[str, Mapping[int, Sequence[Mapping]]], *, task: str,
                baseline: str = "Baseline") -> list[dict]:
     """One row per gate with :data:`EXP2_REPORT_COLUMNS`: the paper's columns and ours, ratios to ``baseline``.
@@ -242,11 +251,14 @@ def exp2_table(runs: Mapping[str, Mapping[int, Sequence[Mapping]]], *, task: str
                          f"pass one of them as the baseline")
     base = runs[baseline]
     base_ep, base_plan, base_rows = _baseline_episode_time(base), _plan_time(base), _model_rows(base)
+    base_flops = _flops_per_episode(base)
     table = []
     for label, by_seed in runs.items():
         row = {"Method": label, **exp2_row(by_seed, base_ep)}
         row["plan vs baseline"] = row["plan time [s]"] / base_plan
         row["compute vs baseline"] = _model_rows(by_seed) / base_rows
+        flops = row["FLOPs per episode"] = _flops_per_episode(by_seed)
+        row["FLOPs vs baseline"] = None if flops is None or not base_flops else flops / base_flops
         row.update(paper_online_row(task, label))
         table.append(row)
     base_rw = next(r["Rw"] for r in table if r["Method"] == baseline)
@@ -259,6 +271,8 @@ def _fmt(value) -> str:
     if value is None:
         return "–"
     if isinstance(value, float):
+        if abs(value) >= 1e6:
+            return f"{value:.3g}"
         return f"{value:.3f}" if abs(value) < 10 else f"{value:.1f}"
     return str(value)
 
