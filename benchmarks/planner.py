@@ -74,9 +74,16 @@ def _cpu_model() -> str:
     return platform.processor() or platform.machine()
 
 
-def _timed(fn):
+def _sync(device) -> None:
+    if torch.device(device).type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+def _timed(fn, device="cpu"):
+    _sync(device)
     wall, cpu = time.perf_counter(), time.process_time()
     out = fn()
+    _sync(device)
     return out, time.perf_counter() - wall, time.process_time() - cpu
 
 
@@ -226,14 +233,14 @@ def _flops_per_plan(planner, td: TensorDict) -> int:
 
 
 def bench_preset(task, preset_name: str, reps: int, warmup: int, seed: int, stock: bool,
-                 breakdown_reps: int = 0, icem_sizes: dict | None = None) -> dict:
+                 breakdown_reps: int = 0, icem_sizes: dict | None = None, device="cpu") -> dict:
     """Interleaved timings of ours, floor, icem and stock for one preset (no icem when ``icem_sizes`` is None)."""
     preset = task.preset(preset_name)
     torch.manual_seed(seed)
-    model = make_model(task, preset)
+    model = make_model(task, preset, device=device)
     planner = make_planner(task, model, preset)
     env = planner.env
-    obs = 0.1 * torch.randn(task.obs_dim)
+    obs = 0.1 * torch.randn(task.obs_dim, device=device)
     td, inputs = record_raw_inputs(planner, TensorDict({"observation": obs}, []))
     shapes = [x.shape for x in inputs]
     floor = _floor_fn(model, inputs)
@@ -260,13 +267,13 @@ def bench_preset(task, preset_name: str, reps: int, warmup: int, seed: int, stoc
     names = list(runs)
     for rep in range(warmup + reps):
         for name in names[rep % len(names):] + names[: rep % len(names)]:
-            out, wall, cpu = _timed(runs[name])
+            out, wall, cpu = _timed(runs[name], device)
             if rep >= warmup:
                 times[name]["wall"].append(wall)
                 times[name]["cpu"].append(cpu)
             if name in actions:
                 actions[name].append(out["action"].clone())
-    low, high = task.action_bounds()
+    low, high = (b.to(device) for b in task.action_bounds())
     for name, acts in actions.items():
         for a in acts:
             if not (torch.isfinite(a).all() and (a >= low).all() and (a <= high).all()):
@@ -274,6 +281,7 @@ def bench_preset(task, preset_name: str, reps: int, warmup: int, seed: int, stoc
     rows = sorted({tuple(s) for s in shapes}, key=lambda s: -s[1])
     result = {
         "preset": preset_name,
+        "device": str(device),
         "sizes": {
             "population": preset.population, "elites": preset.elites,
             "iterations": preset.iterations, "particles": preset.particles,
@@ -361,6 +369,9 @@ def build_parser() -> argparse.ArgumentParser:
                         help=f"iCEM fields replacing {ICEM_SIZES} (of {', '.join(PLANNER_FIELDS)})")
     parser.add_argument("--breakdown", action="store_true",
                         help="also time where our plan's time goes (as many plans as --reps)")
+    parser.add_argument("--device", default="cpu",
+                        help="where the ensemble and planners run (default cpu; on cuda the clocks synchronise "
+                             "the device, and CPU time measures the host only)")
     parser.add_argument("--json", default=None, help="also write the results to this file")
     return parser
 
@@ -375,6 +386,9 @@ def main(argv=None) -> dict:
         "machine": f"{_cpu_model()}, {os.cpu_count()} cores",
         "threads": torch.get_num_threads(),
         "torch": torch.__version__,
+        "device": args.device,
+        "device_name": (torch.cuda.get_device_name(args.device) if torch.device(args.device).type == "cuda"
+                        else _cpu_model()),
         "loadavg_start": os.getloadavg(),
     }
     checks = {}
@@ -391,7 +405,7 @@ def main(argv=None) -> dict:
         reps = args.reps if args.reps is not None else DEFAULT_REPS.get(name, 5)
         icem_sizes = None if args.no_icem else {**ICEM_SIZES, **parse_overrides(args.icem_set, PLANNER_FIELDS)}
         r = bench_preset(task, name, reps, args.warmup, args.seed, not args.no_stock,
-                         reps if args.breakdown else 0, icem_sizes)
+                         reps if args.breakdown else 0, icem_sizes, device=args.device)
         results.append(r)
         print(f"{name}: {r['sizes']}, {r['raw_calls']} raw calls {r['raw_shapes']}")
         f = r["flops_per_plan"]

@@ -215,3 +215,24 @@ def test_compute_frontier_writes_one_row_per_planner_and_gate(checkpoint, tmp_pa
     assert all(r["task"] == "point1d" and r["seeds"] == "1" for r in read) and figure.stat().st_size > 0
     assert "goal " in capsys.readouterr().out
     assert bench.main(args) == rows  # resumed from the logs: nothing run again
+
+
+def test_gpu_script_runs_on_cpu_and_writes_one_json(tmp_path):
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    out = tmp_path / "gpu.json"
+    env = {**os.environ, "PATH": f"{Path(sys.executable).parent}{os.pathsep}{os.environ['PATH']}"}
+    subprocess.run(["bash", str(root / "benchmarks" / "gpu.sh"), "--device", "cpu", "--smoke", "--out", str(out)],
+                   check=True, cwd=tmp_path, env=env, capture_output=True, timeout=600)
+    result = json.loads(out.read_text())
+    assert result["info"]["device"] == "cpu" and [r["preset"] for r in result["results"]] == ["cpu"]
+    assert result["results"][0]["median_wall"]["ours"] > 0
+    episode = result["gated_episode"]
+    assert episode["device"] == "cpu" and episode["steps"] == 200 and 0 < episode["replan_rate"] < 1
+    assert episode["plan_flops"] > 0
+    exp1 = result["exp1_episode"]
+    assert exp1["device"] == "cpu" and exp1["spec"] == "fut:beta=4,lookahead=1" and 0 < exp1["replans"] <= 200

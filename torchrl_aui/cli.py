@@ -86,6 +86,7 @@ def exp1_arguments(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
     p.add_argument("--video", type=int, nargs="+", default=None, metavar="SEED",
                    help="seeds (among --seeds) whose episodes are recorded as videos, replans marked, in "
                    "<out>/videos/<label>_seed<k>.mp4 (.gif without the video extra); default: none")
+    p.add_argument("--device", default="cpu", help="where the episodes run, e.g. cuda (default cpu)")
     SweepRunner.add_arguments(p)
     return p
 
@@ -152,7 +153,7 @@ def _train(args) -> None:
 def _exp1(args) -> None:
     result = run_exp1(args.checkpoint, args.gates, args.seeds, out=args.out,
                       planner=parse_overrides(args.sets, PLANNER_FIELDS), runner=SweepRunner.from_args(args),
-                      video_seeds=args.video)
+                      video_seeds=args.video, device=args.device)
     print(next(path for path in result.paths if path.name == "table.md").read_text(), end="")
     for path in result.videos:
         print(f"video: {path}")

@@ -97,8 +97,9 @@ def run_episode(job: Mapping[str, Any]) -> dict:
             number, so the episode is the same as without, but ``wall``
             includes it. ``"video_env"``: keyword arguments of that env
             (:func:`~torchrl_aui.tasks.make_env`), e.g. ``{"camera_name":
-            "front"}``, for the view only. Neither is part of the job's key
-            (:data:`EPISODE_KEY`).
+            "front"}``, for the view only. ``"device"``: where the model,
+            planner, gate and env tensors live (default ``"cpu"``). None of
+            these is part of the job's key (:data:`EPISODE_KEY`).
 
     Returns:
         The episode's record: ``spec``, ``label``, ``seed``, ``planner``,
@@ -117,13 +118,14 @@ def run_episode(job: Mapping[str, Any]) -> dict:
         raise KeyError(f"an Experiment I job needs {missing}; got {sorted(job)}")
     torch.set_num_threads(1)
     planner_cfg = check_planner(job.get("planner"))
-    loaded = pretrained(job["checkpoint"])
+    device = job.get("device", "cpu")
+    loaded = pretrained(job["checkpoint"], device)
     preset = loaded.preset.replace(**planner_cfg)
     planner = make_planner(loaded.task, loaded.model, preset)
-    policy = GatedPlanner(planner, pretrained_gate(job["spec"], job["checkpoint"]))
+    policy = GatedPlanner(planner, pretrained_gate(job["spec"], job["checkpoint"], device))
     video = job.get("video")
     view = {"render_mode": "rgb_array", **job.get("video_env", {})} if video else {}
-    env = policy.prepare_env(make_env(loaded.task, **view))
+    env = policy.prepare_env(make_env(loaded.task, device=device, **view))
     capture = FrameCapture() if video else None
     if capture is not None:
         env.append_transform(capture)
@@ -161,15 +163,19 @@ def _episode_fields(td: TensorDictBase, policy: GatedPlanner, horizon: int, wall
 
 
 def episode_jobs(checkpoint: str | os.PathLike, gates: Sequence[str], seeds: Iterable[int],
-                 planner: Mapping[str, Any] | None = None) -> list[dict]:
+                 planner: Mapping[str, Any] | None = None, device="cpu") -> list[dict]:
     """The jobs of a sweep: one per (spec, seed), specs outer, with the checkpoint's absolute path.
+
+    A ``device`` other than ``"cpu"`` is the jobs' ``"device"`` field.
 
     Examples:
         >>> [(j["spec"], j["seed"]) for j in episode_jobs("m.pt", ["baseline", "nskip:n=3"], [0, 1])]
         [('baseline', 0), ('baseline', 1), ('nskip:n=3', 0), ('nskip:n=3', 1)]
     """
     path, planner, seeds = os.path.abspath(checkpoint), check_planner(planner), list(seeds)
-    return [{"checkpoint": path, "spec": spec, "seed": seed, "planner": planner} for spec in gates for seed in seeds]
+    where = {} if str(device) == "cpu" else {"device": str(device)}
+    return [{"checkpoint": path, "spec": spec, "seed": seed, "planner": planner, **where}
+            for spec in gates for seed in seeds]
 
 
 def _report(job: dict, record: dict) -> None:
@@ -205,7 +211,8 @@ class Exp1Result:
 def run_exp1(checkpoint: str | os.PathLike, gates: Sequence[str] | None, seeds: Iterable[int], *,
              out: str | os.PathLike, planner: Mapping[str, Any] | None = None, runner: SweepRunner | None = None,
              paper: Mapping[str, Sequence[float]] | None = None, plots: bool = True,
-             video_seeds: Iterable[int] | None = None, video_env: Mapping[str, Any] | None = None) -> Exp1Result:
+             video_seeds: Iterable[int] | None = None, video_env: Mapping[str, Any] | None = None,
+             device="cpu") -> Exp1Result:
     """Runs Experiment I: one episode per gate spec and seed on a pre-trained model; writes its table and figures.
 
     Args:
@@ -229,6 +236,8 @@ def run_exp1(checkpoint: str | os.PathLike, gates: Sequence[str] | None, seeds: 
             same episode: it is seeded from its job); the log keeps its record.
         video_env: keyword arguments of the rendering env for the view, e.g.
             ``{"camera_name": "front"}`` (the job field ``"video_env"``).
+        device: where the episodes run (the job field ``"device"``), e.g.
+            ``"cuda"``; the records do not depend on it beyond float rounding.
 
     Returns:
         An :class:`Exp1Result`.
@@ -254,7 +263,7 @@ def run_exp1(checkpoint: str | os.PathLike, gates: Sequence[str] | None, seeds: 
     check_gate_specs(gates)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    jobs = _with_videos(episode_jobs(checkpoint, gates, seeds, planner), seeds, video_seeds, out / "videos",
+    jobs = _with_videos(episode_jobs(checkpoint, gates, seeds, planner, device), seeds, video_seeds, out / "videos",
                         video_env)
     records = _run_jobs(jobs, out / "episodes.jsonl", planner, runner)
     videos = _missing_videos(jobs)

@@ -35,21 +35,22 @@ class Pretrained:
 _LOADED: dict[tuple, Pretrained] = {}
 
 
-def pretrained(checkpoint: str | os.PathLike) -> Pretrained:
-    """The checkpoint's :class:`Pretrained`, loaded once per process and file version.
+def pretrained(checkpoint: str | os.PathLike, device="cpu") -> Pretrained:
+    """The checkpoint's :class:`Pretrained` on ``device`` (model and buffer), loaded once per process and file version.
 
-    The last checkpoint asked for is kept, keyed by its path and
-    modification time, so a checkpoint rewritten in place is read again.
+    The last checkpoint asked for is kept, keyed by its path, modification
+    time and device, so a checkpoint rewritten in place is read again.
     """
     path = os.fspath(checkpoint)
-    key = (path, os.stat(path).st_mtime_ns) if os.path.exists(path) else (path, None)
+    key = (path, os.stat(path).st_mtime_ns if os.path.exists(path) else None, str(device))
     if key not in _LOADED:
         _LOADED.clear()
-        _LOADED[key] = Pretrained(*load_pretrained(path))
+        task, preset, model, buffer = load_pretrained(path, device=device)
+        _LOADED[key] = Pretrained(task, preset, model, buffer.to(device))
     return _LOADED[key]
 
 
-def pretrained_gate(spec: str | tuple[str, dict], checkpoint: str | os.PathLike) -> ReplanGate:
+def pretrained_gate(spec: str | tuple[str, dict], checkpoint: str | os.PathLike, device="cpu") -> ReplanGate:
     """``make_gate(spec)`` after it learnt from the checkpoint's model.
 
     That is ``gate.on_model_update(model, data)`` with ``data``
@@ -61,7 +62,7 @@ def pretrained_gate(spec: str | tuple[str, dict], checkpoint: str | os.PathLike)
         ValueError: the gate refits on the model's data but the checkpoint
             holds only the random first episode.
     """
-    loaded = pretrained(checkpoint)
+    loaded = pretrained(checkpoint, device)
     gate = make_gate(spec)
     if gate.refits_on_model_update and loaded.planned.shape[0] == 0:
         raise ValueError(f"gate spec {spec!r} learns from the planner-collected transitions of {checkpoint}, "
