@@ -108,6 +108,20 @@ PUSHER = register_task(
                 iterations=3, particles=5, hidden=200, num_layers=3,
                 weight_decays=PETS_DECAYS_3X200, online_episodes=15,
             ),
+            # the Reacher `large` planner: on a 10-episode model it scored -110.9 / -102.0 / ... where
+            # `icem_large` scored -117.6 / -151.9 / -150.0 (docs/results.md)
+            "large": Preset(
+                task_horizon=150, plan_horizon=25, population=200, elites=20,
+                iterations=5, particles=10, hidden=200, num_layers=3,
+                weight_decays=PETS_DECAYS_3X200, online_episodes=30,
+            ),
+            # iCEM at the `large` particle count: 100 candidates decaying by 1.25 over 3 iterations, 10
+            # elites (3 kept), colored noise beta 2; 0.255 of `large` CEM's model FLOPs
+            "icem_large": Preset(
+                task_horizon=150, plan_horizon=25, population=100, elites=10,
+                iterations=3, particles=10, hidden=200, num_layers=3,
+                weight_decays=PETS_DECAYS_3X200, online_episodes=30, planner="icem",
+            ),
             "paper": Preset(
                 task_horizon=150, plan_horizon=25, population=500, elites=50,
                 iterations=5, particles=20, hidden=200, num_layers=3,

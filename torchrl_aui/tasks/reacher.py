@@ -115,6 +115,14 @@ REACHER = register_task(
                 iterations=5, particles=10, hidden=200, num_layers=3,
                 weight_decays=DECAYS_3X200, online_episodes=15,
             ),
+            # iCEM at the `large` particle count: 100 candidates decaying by 1.25 over 3 iterations, 10
+            # elites (3 kept), colored noise beta 2; 0.255 of `large` CEM's model FLOPs. It does not solve
+            # Reacher: -127.4 against `large`'s -58.1 on one 10-episode model, 3 seeds (docs/results.md)
+            "icem_large": Preset(
+                task_horizon=150, plan_horizon=25, population=100, elites=10,
+                iterations=3, particles=10, hidden=200, num_layers=3,
+                weight_decays=DECAYS_3X200, online_episodes=30, planner="icem",
+            ),
             "paper": Preset(
                 task_horizon=150, plan_horizon=25, population=400, elites=40,
                 iterations=5, particles=20, hidden=200, num_layers=4,
