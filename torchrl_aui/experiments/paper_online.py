@@ -9,7 +9,7 @@ The online table names N-Skip by its period, not by the steps skipped:
 its NSKIP2 replans 50 %, NSKIP3 33 % and NSKIP4 25 % of the steps (its
 RcPer@Max column and text say so), where the appendix tables of
 Experiment I, and our ``nskip:n``, count the skipped steps (NSKIP1 is 50 %).
-So the paper's online NSKIP\ *k* is keyed here by our ``NSKIP{k-1}``.
+So the paper's online NSKIP(k) is keyed here by our ``NSKIP{k-1}``.
 
 Examples:
     >>> paper_online_row("pets_cartpole", "NSKIP3")["paper RcPer@Max"]  # the paper's online NSKIP4

@@ -108,7 +108,7 @@ PUSHER = register_task(
                 iterations=3, particles=5, hidden=200, num_layers=3,
                 weight_decays=PETS_DECAYS_3X200, online_episodes=15,
             ),
-            # the Reacher `large` planner: on a 10-episode model it scored -110.9 / -102.0 / ... where
+            # the Reacher `large` planner: on a 10-episode model it scored -110.9 / -102.0 / -128.0 where
             # `icem_large` scored -117.6 / -151.9 / -150.0 (docs/results.md)
             "large": Preset(
                 task_horizon=150, plan_horizon=25, population=200, elites=20,
