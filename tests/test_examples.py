@@ -217,17 +217,21 @@ def test_compute_frontier_writes_one_row_per_planner_and_gate(checkpoint, tmp_pa
     assert bench.main(args) == rows  # resumed from the logs: nothing run again
 
 
-def test_gpu_script_runs_on_cpu_and_writes_one_json(tmp_path):
+def _run_shell_benchmark(name, *args, cwd):
     import os
     import subprocess
     import sys
     from pathlib import Path
 
-    root = Path(__file__).resolve().parents[1]
-    out = tmp_path / "gpu.json"
+    script = Path(__file__).resolve().parents[1] / "benchmarks" / name
     env = {**os.environ, "PATH": f"{Path(sys.executable).parent}{os.pathsep}{os.environ['PATH']}"}
-    subprocess.run(["bash", str(root / "benchmarks" / "gpu.sh"), "--device", "cpu", "--smoke", "--out", str(out)],
-                   check=True, cwd=tmp_path, env=env, capture_output=True, timeout=600)
+    return subprocess.run(["bash", str(script), *args], check=True, cwd=cwd, env=env, capture_output=True,
+                          text=True, timeout=600)
+
+
+def test_gpu_script_runs_on_cpu_and_writes_one_json(tmp_path):
+    out = tmp_path / "gpu.json"
+    _run_shell_benchmark("gpu.sh", "--device", "cpu", "--smoke", "--out", str(out), cwd=tmp_path)
     result = json.loads(out.read_text())
     assert result["info"]["device"] == "cpu" and [r["preset"] for r in result["results"]] == ["cpu"]
     assert result["results"][0]["median_wall"]["ours"] > 0
@@ -236,3 +240,16 @@ def test_gpu_script_runs_on_cpu_and_writes_one_json(tmp_path):
     assert episode["plan_flops"] > 0
     exp1 = result["exp1_episode"]
     assert exp1["device"] == "cpu" and exp1["spec"] == "fut:beta=4,lookahead=1" and 0 < exp1["replans"] <= 200
+
+
+def test_halfcheetah_gpu_script_runs_its_experiment_on_cpu(tmp_path):
+    import csv
+
+    out = tmp_path / "exp2_hc"
+    _run_shell_benchmark("exp2_halfcheetah_gpu.sh", "--device", "cpu", "--smoke", "--out", str(out), cwd=tmp_path)
+    with open(out / "report" / "table.csv") as f:
+        rows = {r["Method"]: r for r in csv.DictReader(f)}
+    assert list(rows) == ["Baseline", "FUT01β0.1", "BICHO10β0.05"]
+    assert float(rows["FUT01β0.1"]["paper Rw"]) == 12605.52  # the paper's online HalfCheetah row
+    metrics = out / "Baseline" / "seed0" / "metrics.csv"
+    assert len(metrics.read_text().splitlines()) == 1 + 2  # the random episode and one planner episode

@@ -100,6 +100,7 @@ def exp2_arguments(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
     _gates(p, DEFAULT_GATES, "gate specs, one run per gate and seed")
     _sets(p, PRESET_FIELDS, "preset fields")
     p.add_argument("--out", default="runs/exp2", help="runs go to <out>/<gate label>/seed<k>")
+    p.add_argument("--device", default="cpu", help="where the runs train and plan, e.g. cuda (default cpu)")
     SweepRunner.add_arguments(p)
     return p
 
@@ -161,7 +162,8 @@ def _exp1(args) -> None:
 
 def _exp2(args) -> None:
     result = run_exp2(args.task, args.gates, args.seeds, preset=args.preset, episodes=args.episodes, out=args.out,
-                      overrides=parse_overrides(args.sets, PRESET_FIELDS), runner=SweepRunner.from_args(args))
+                      overrides=parse_overrides(args.sets, PRESET_FIELDS), runner=SweepRunner.from_args(args),
+                      device=args.device)
     print(f"done; report with: torchrl-aui report --runs {result.out}")
 
 

@@ -77,7 +77,8 @@ def exp2_job(job: Mapping[str, Any]) -> dict:
     Args:
         job: ``task``, ``preset`` (names), ``episodes``, ``seed``, ``gate``
             (spec), ``out_dir``; optional ``overrides`` (preset fields; lists
-            become tuples) and further fields, copied to the record.
+            become tuples), ``device`` (default ``"cpu"``) and further
+            fields, copied to the record.
 
     Returns:
         The job's fields with ``best``, ``replan_rate`` and ``wall`` of its
@@ -87,7 +88,8 @@ def exp2_job(job: Mapping[str, Any]) -> dict:
     overrides = {k: tuple(v) if isinstance(v, list) else v for k, v in (job.get("overrides") or {}).items()}
     episodes = int(job["episodes"])
     result = train(job["task"], job["preset"], episodes=episodes, seed=int(job["seed"]), out_dir=job["out_dir"],
-                   resume=True, gate=job["gate"], logger="csv", progress=False, **overrides)
+                   resume=True, gate=job["gate"], logger="csv", progress=False, device=job.get("device", "cpu"),
+                   **overrides)
     rows = result.rows[: episodes + 1]
     planned = rows[1:]
     return {**job, "best": max(r["episode_reward"] for r in planned),
@@ -123,7 +125,7 @@ def _check_same_setting(path: Path, experiment: dict) -> None:
 
 def run_exp2(task: str, gates: Sequence[str], seeds: Sequence[int], *, preset: str = "cpu", episodes: int = 15,
              out: str | os.PathLike, overrides: Mapping[str, Any] | None = None,
-             runner: SweepRunner | None = None) -> Exp2Result:
+             runner: SweepRunner | None = None, device="cpu") -> Exp2Result:
     """Experiment II: one online training run from scratch per (gate spec, seed), resumable.
 
     Every run is :func:`~torchrl_aui.training.train` with ``resume=True``,
@@ -142,6 +144,8 @@ def run_exp2(task: str, gates: Sequence[str], seeds: Sequence[int], *, preset: s
         overrides: preset fields to replace, e.g. ``{"epochs": 2}``.
         runner: where the runs go; default one at a time in this process.
             With ``runner.progress`` a line is printed per finished run.
+        device: where each run trains and plans (the job field ``"device"``,
+            e.g. ``"cuda"``); a run resumes only on the device it started on.
 
     Returns:
         An :class:`Exp2Result`.
@@ -162,8 +166,9 @@ def run_exp2(task: str, gates: Sequence[str], seeds: Sequence[int], *, preset: s
     _check_same_setting(out / "experiment.json", experiment)
     out.mkdir(parents=True, exist_ok=True)
     (out / "experiment.json").write_text(json.dumps(experiment, indent=2))
+    where = {} if str(device) == "cpu" else {"device": str(device)}
     jobs = [{"task": task, "preset": preset, "episodes": episodes, "seed": seed, "gate": spec, "label": label,
-             "out_dir": str(out / label / f"seed{seed}"), "overrides": experiment["overrides"]}
+             "out_dir": str(out / label / f"seed{seed}"), "overrides": experiment["overrides"], **where}
             for label, spec in methods.items() for seed in seeds]
     runner = SweepRunner() if runner is None else runner
 
