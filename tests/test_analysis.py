@@ -120,3 +120,22 @@ def test_paired_vs_nskip_outside_the_curve_and_missing_seeds():
     assert math.isnan(out["diff_mean"]) and math.isnan(out["nskip_reward_mean"])
     with pytest.raises(MissingRunsError, match=r"seeds \[1\]"):
         paired_vs_nskip([{"seed": 1, "reward": 1.0, "replans": 45, "steps": 200}], nskip)
+
+
+def test_paired_episodes_pairs_by_seed_and_episode_with_a_t_interval():
+    from torchrl_aui.analysis import paired_episodes
+
+    def rows(*rewards):
+        return [{"episode_reward": r} for r in (0.0, *rewards)]
+
+    method = {0: rows(1.0, 4.0, 6.0), 1: rows(2.0, 3.0, 5.0), 2: rows(9.0, 9.0, 9.0)}
+    base = {0: rows(1.0, 3.0, 4.0), 1: rows(0.0, 3.0, 4.0)}  # no seed 2: its episodes have no pair
+    out = paired_episodes(method, base, first=2)
+    assert out["pairs"] == 4 and out["reward_mean"] == pytest.approx(4.5)
+    assert out["diff_mean"] == pytest.approx(1.0)  # differences 1, 2, 0, 1
+    half = 3.182446305284263 * (2 / 3) ** 0.5 / 2  # t(0.975, 3) * sd / sqrt(4)
+    assert (out["diff_ci_low"], out["diff_ci_high"]) == pytest.approx((1 - half, 1 + half))
+    with pytest.raises(ValueError, match="first must be a planner episode"):
+        paired_episodes(method, base, first=0)
+    with pytest.raises(MissingRunsError, match="no episode pairs from episode 4 on"):
+        paired_episodes(method, base, first=4)

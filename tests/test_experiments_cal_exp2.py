@@ -158,6 +158,9 @@ def test_run_exp2_and_its_report(exp2_runs, tmp_path, monkeypatch):
     base_flops = report.row("Baseline")["FLOPs per episode"]
     assert base_flops > 0 and report.row("Baseline")["FLOPs vs baseline"] == 1.0
     assert 0 < report.row("NSKIP2")["FLOPs vs baseline"] < 1  # one plan in three
+    assert report.row("Baseline")["Δ 2nd half"] == 0.0  # the baseline against itself, episode 1 (of 1)
+    nskip = report.row("NSKIP2")
+    assert nskip["Rw 2nd half"] - report.row("Baseline")["Rw 2nd half"] == pytest.approx(nskip["Δ 2nd half"])
     lines = report.table_md.read_text().splitlines()
     assert lines[0].startswith("test_point1d, preset cpu, epochs=2, 1 planner episodes, seeds [0]; baseline mean")
     assert len(lines) == 4 + 2 and lines[4].startswith("| Baseline | ")

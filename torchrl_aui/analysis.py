@@ -15,7 +15,7 @@ import torch
 from . import keys as K
 
 __all__ = ["EXP1_COLUMNS", "EXP2_COLUMNS", "exp1_row", "exp2_row", "skip_runs", "prediction_errors",
-           "MissingRunsError", "interpolate_reward", "paired_vs_nskip"]
+           "MissingRunsError", "interpolate_reward", "paired_vs_nskip", "paired_episodes"]
 
 EXP1_COLUMNS = ("Rw", "RwSTD", "Rc", "RcSTD", "RcPer", "i mean", "i STD", "RwMin", "RwMax", "wall [s]")
 EXP2_COLUMNS = ("Rw", "RwSTD", "RcPer@Max", "EpN@Max", "RelEp#@Max", "RelPlan@Max", "RcPer", "plan time [s]", "wall [s]")
@@ -209,3 +209,49 @@ def paired_vs_nskip(method: Sequence[Mapping], nskip: Sequence[Mapping], *, conf
         "diff_ci_low": mean - half, "diff_ci_high": mean + half, "diffs": diff.tolist(),
         "nskip_between": (below, above),
     }
+
+
+def paired_episodes(runs: Mapping[int, Sequence[Mapping]], baseline: Mapping[int, Sequence[Mapping]], *,
+                    first: int, confidence: float = 0.95) -> dict[str, float]:
+    """Mean planner-episode reward from episode ``first`` on, and its difference from ``baseline``'s, paired.
+
+    ``runs`` and ``baseline`` map seed -> metrics rows of
+    :func:`torchrl_aui.training.train` (row ``k`` is episode ``k``, 0 the
+    random one). The trainer seeds episode ``k`` of run seed ``s`` from
+    ``(s, k)`` alone, so both methods meet the same start state and goal there
+    and the pair's difference is the method's, not the episode's. The pairs
+    are every (seed, episode) with ``first <= k`` that both have; the
+    interval is Student's t over them. It treats the episodes as independent,
+    which they are not quite (a seed's episodes share its model's history),
+    so it is narrower than one over seeds alone.
+
+    Returns:
+        ``pairs``, ``reward_mean`` (the method's, over the pairs),
+        ``diff_mean``, ``diff_ci_low``, ``diff_ci_high`` (NaN with fewer
+        than two pairs).
+
+    Examples:
+        >>> rows = lambda *r: [{"episode_reward": x} for x in (0.0, *r)]
+        >>> out = paired_episodes({0: rows(5.0, 7.0, 9.0)}, {0: rows(5.0, 6.0, 7.0)}, first=2)
+        >>> out["pairs"], out["reward_mean"], out["diff_mean"]
+        (2, 8.0, 1.5)
+    """
+    from scipy import stats
+
+    if first < 1:
+        raise ValueError(f"first must be a planner episode (>= 1), got {first}")
+    diffs, rewards = [], []
+    for seed, rows in runs.items():
+        base = baseline.get(seed, ())
+        for k in range(first, min(len(rows), len(base))):
+            rewards.append(rows[k]["episode_reward"])
+            diffs.append(rows[k]["episode_reward"] - base[k]["episode_reward"])
+    n = len(diffs)
+    if not n:
+        raise MissingRunsError(f"no episode pairs from episode {first} on")
+    diff = np.asarray(diffs, dtype=float)
+    mean = float(diff.mean())
+    half = float(stats.t.ppf(0.5 + confidence / 2, n - 1) * diff.std(ddof=1) / math.sqrt(n)) if n > 1 else math.nan
+    return {"pairs": n, "reward_mean": float(np.mean(rewards)), "diff_mean": mean,
+            "diff_ci_low": mean - half, "diff_ci_high": mean + half}
+

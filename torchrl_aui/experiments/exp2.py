@@ -24,7 +24,7 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 import torch
 
-from ..analysis import EXP2_COLUMNS, MissingRunsError, exp2_row
+from ..analysis import EXP2_COLUMNS, MissingRunsError, exp2_row, paired_episodes
 from ..io import read_json
 from ..tasks import get_task
 from ..training import train
@@ -42,8 +42,11 @@ RUNS_KEY = ("gate", "seed", "episodes")
 """What identifies a run in ``runs.jsonl``: a rerun with more episodes continues every run from its checkpoint."""
 
 EXP2_REPORT_COLUMNS = ("Method", *EXP2_COLUMNS, "plan vs baseline", "compute vs baseline", "FLOPs per episode",
-                       "FLOPs vs baseline", "Rw / baseline", *PAPER_ONLINE_COLUMNS)
-"""The columns of the report's table."""
+                       "FLOPs vs baseline", "Rw / baseline", "Rw 2nd half", "Δ 2nd half", "Δ CI low", "Δ CI high",
+                       *PAPER_ONLINE_COLUMNS)
+"""The columns of the report's table. ``Rw 2nd half``: the mean reward of the second half of the planner
+episodes; ``Δ 2nd half`` and its 95 % interval: its difference from the baseline's, paired by seed and
+episode (:func:`~torchrl_aui.analysis.paired_episodes`)."""
 
 _SETTING = ("task", "preset", "overrides")
 
@@ -264,6 +267,10 @@ def exp2_table(runs: Mapping[str, Mapping[int, Sequence[Mapping]]], *, task: str
         row["compute vs baseline"] = _model_rows(by_seed) / base_rows
         flops = row["FLOPs per episode"] = _flops_per_episode(by_seed)
         row["FLOPs vs baseline"] = None if flops is None or not base_flops else flops / base_flops
+        episodes = min(len(rows) for rows in by_seed.values()) - 1
+        late = paired_episodes(by_seed, base, first=episodes // 2 + 1)
+        row["Rw 2nd half"], row["Δ 2nd half"] = late["reward_mean"], late["diff_mean"]
+        row["Δ CI low"], row["Δ CI high"] = late["diff_ci_low"], late["diff_ci_high"]
         row.update(paper_online_row(task, label))
         table.append(row)
     base_rw = next(r["Rw"] for r in table if r["Method"] == baseline)
