@@ -303,13 +303,14 @@ def exp2_markdown(table: Sequence[Mapping], experiment: Mapping, baseline_episod
 
 def plot_exp2(runs: Mapping[str, Mapping[int, Sequence[Mapping]]], baseline_episode_time: float,
               path: str | os.PathLike, experiment: Mapping) -> Path:
-    """The report's figure: reward against relative wall time, replanning rate and prediction error by episode."""
+    """The report's figure: reward against relative wall time; the second half's rewards by episode (every method
+    meets the same goals at the same episode); replanning rate and prediction error by episode."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(3, 1, figsize=(7, 10), sharex=False)
+    fig, axes = plt.subplots(4, 1, figsize=(7, 13), sharex=False)
     for label, by_seed in runs.items():
         rew = np.array([[r["episode_reward"] for r in rows] for rows in by_seed.values()])
         t = np.array([np.cumsum([r["iteration_time"] for r in rows]) for rows in by_seed.values()])
@@ -321,16 +322,20 @@ def plot_exp2(runs: Mapping[str, Mapping[int, Sequence[Mapping]]], baseline_epis
         axes[0].fill_between(x, rew.min(0), rew.max(0), color=line.get_color(), alpha=0.15)
         axes[0].axvline(x[-1], color=line.get_color(), ls=":", lw=1)
         ep = np.arange(rew.shape[1])
-        axes[1].plot(ep[1:], rate.mean(0)[1:] * 100, marker="o", ms=3, label=label)
-        axes[2].plot(ep[1:], err[:, 1:].mean(0), marker="o", ms=3, label=label)
+        late = ep >= (rew.shape[1] - 1) // 2 + 1
+        axes[1].plot(ep[late], rew.mean(0)[late], marker="o", ms=3, label=label)
+        axes[2].plot(ep[1:], rate.mean(0)[1:] * 100, marker="o", ms=3, label=label)
+        axes[3].plot(ep[1:], err[:, 1:].mean(0), marker="o", ms=3, label=label)
     axes[0].set_xlabel("relative wall time [baseline episodes]")
     axes[0].set_ylabel("episode reward (mean, min-max band)")
-    axes[1].set_xlabel("episode")
-    axes[1].set_ylabel("replanning rate [%]")
+    axes[1].set_xlabel("episode (second half)")
+    axes[1].set_ylabel("episode reward (mean over seeds)")
     axes[2].set_xlabel("episode")
-    axes[2].set_ylabel("mean ||s - ŝ|| of executed steps")
+    axes[2].set_ylabel("replanning rate [%]")
+    axes[3].set_xlabel("episode")
+    axes[3].set_ylabel("mean ||s - ŝ|| of executed steps")
     axes[0].set_title(f"Experiment II, {experiment['task']} ({experiment['preset']} preset, "
-                      f"{len(experiment['seeds'])} seeds)")
+                      f"{len(experiment['seeds'])} seed{'s' if len(experiment['seeds']) != 1 else ''})")
     for ax in axes:
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8)
