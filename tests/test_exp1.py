@@ -189,3 +189,13 @@ def test_families_and_plan_ages():
     assert gate_family("baseline") == gate_family("nskip:n=9") == "nskip"
     assert gate_family("bicho:beta=64,lookahead=20") == gate_family("bicho:lookahead=20,beta=4") == "bicho:lookahead=20"
     assert gate_family("gap:beta=1,lookahead=10,two_sided=true") == "gap:lookahead=10,two_sided=True"
+
+
+def test_episode_jobs_carry_a_device_only_when_it_is_not_the_cpu():
+    from torchrl_aui.experiments.exp1 import EPISODE_KEY, episode_jobs
+
+    cpu = episode_jobs("m.pt", ["baseline"], [0])
+    cuda = episode_jobs("m.pt", ["baseline"], [0], device="cuda")
+    assert "device" not in cpu[0] and cuda[0]["device"] == "cuda"
+    assert "device" not in EPISODE_KEY  # a log written on one device is read back on another
+    assert {k: v for k, v in cuda[0].items() if k != "device"} == cpu[0]
