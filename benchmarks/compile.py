@@ -59,16 +59,11 @@ torch._inductor.config.fallback_random = True
 from torchrl_aui.tasks.base import get_task  # noqa: E402
 
 
-def _cpu_time(fn) -> float:
-    start = time.process_time()
+def _timed(fn) -> tuple[float, float]:
+    """``(wall, cpu)`` seconds of ``fn()``."""
+    wall, cpu = time.perf_counter(), time.process_time()
     fn()
-    return time.process_time() - start
-
-
-def _wall_time(fn) -> float:
-    start = time.perf_counter()
-    fn()
-    return time.perf_counter() - start
+    return time.perf_counter() - wall, time.process_time() - cpu
 
 
 class _Target:
@@ -122,22 +117,22 @@ def bench_preset(task, preset_name: str, what: str, reps: int, episodes: int, se
     graphs0 = counters["stats"]["unique_graphs"]
     compiled = target.compile()
     target.use(compiled)
-    cold_first = _wall_time(plan)
+    cold_first = _timed(plan)[0]
     graphs = counters["stats"]["unique_graphs"] - graphs0
     times = {"eager": [], "compiled": []}
     walls = {"eager": [], "compiled": []}
     for rep in range(reps):
         for name in (("eager", "compiled") if rep % 2 else ("compiled", "eager")):
             target.use(compiled if name == "compiled" else None)
-            wall = time.perf_counter()
-            times[name].append(_cpu_time(plan))
-            walls[name].append(time.perf_counter() - wall)
+            wall, cpu = _timed(plan)
+            times[name].append(cpu)
+            walls[name].append(wall)
     med = {name: statistics.median(t) for name, t in times.items()}
     med_wall = {name: statistics.median(t) for name, t in walls.items()}
     torch._dynamo.reset()
     compiled = target.compile()
     target.use(compiled)
-    warm_first = _wall_time(plan)
+    warm_first = _timed(plan)[0]
     target.use(None)
     gain = med["eager"] - med["compiled"]
     compile_s = {"cold": cold_first - med_wall["compiled"], "warm": warm_first - med_wall["compiled"]}

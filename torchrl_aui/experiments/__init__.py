@@ -16,7 +16,7 @@ from .exp1 import (EPISODE_KEY, TABLE_COLUMNS, Exp1Result, episode_jobs, gate_fa
                    plot_reward_vs_replanning, plot_trajectory_quality, run_episode, run_exp1, table_rows,
                    write_figures, write_table)
 from .options import (PLANNER_FIELDS, PRESET_FIELDS, check_gate_list, check_gate_specs, check_log_planner, check_planner,
-                      check_seeds, parse_overrides, parse_planner)
+                      check_seeds, device_field, parse_overrides, parse_planner)
 from .pretrained import Pretrained, pretrained, pretrained_gate
 from .plan_figure import (RngTape, episode_rollout, plan_against_reality, plan_figure_name, reproject,
                           score_threshold)
@@ -70,6 +70,7 @@ __all__ = [
     "check_seeds",
     "check_gate_list",
     "check_gate_specs",
+    "device_field",
     "plan_ages",
     "plot_gate_scores",
     "plot_reward_vs_replanning",

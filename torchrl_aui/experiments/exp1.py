@@ -63,7 +63,7 @@ from ..gated import GatedPlanner
 from ..gates import GATES, gate_label, parse_gate_spec
 from ..tasks import make_env
 from ..video import FrameCapture, video_name, video_paths, write_clip
-from .options import check_gate_specs, check_log_planner, check_planner, check_seeds
+from .options import check_gate_specs, check_log_planner, check_planner, check_seeds, device_field
 from .paper import PAPER, PAPER_COLUMNS, SWEEPS
 from .pretrained import pretrained, pretrained_gate
 from .sweep import SweepRunner
@@ -173,8 +173,7 @@ def episode_jobs(checkpoint: str | os.PathLike, gates: Sequence[str], seeds: Ite
         [('baseline', 0), ('baseline', 1), ('nskip:n=3', 0), ('nskip:n=3', 1)]
     """
     path, planner, seeds = os.path.abspath(checkpoint), check_planner(planner), list(seeds)
-    where = {} if str(device) == "cpu" else {"device": str(device)}
-    return [{"checkpoint": path, "spec": spec, "seed": seed, "planner": planner, **where}
+    return [{"checkpoint": path, "spec": spec, "seed": seed, "planner": planner, **device_field(device)}
             for spec in gates for seed in seeds]
 
 

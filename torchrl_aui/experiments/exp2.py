@@ -28,7 +28,7 @@ from ..analysis import EXP2_COLUMNS, MissingRunsError, exp2_row, paired_episodes
 from ..io import read_json
 from ..tasks import get_task
 from ..training import train
-from .options import PRESET_FIELDS, check_gate_specs, check_seeds
+from .options import PRESET_FIELDS, check_gate_specs, check_seeds, device_field
 from .paper_online import PAPER_ONLINE_COLUMNS, paper_online_row
 from .sweep import SweepRunner
 
@@ -169,9 +169,8 @@ def run_exp2(task: str, gates: Sequence[str], seeds: Sequence[int], *, preset: s
     _check_same_setting(out / "experiment.json", experiment)
     out.mkdir(parents=True, exist_ok=True)
     (out / "experiment.json").write_text(json.dumps(experiment, indent=2))
-    where = {} if str(device) == "cpu" else {"device": str(device)}
     jobs = [{"task": task, "preset": preset, "episodes": episodes, "seed": seed, "gate": spec, "label": label,
-             "out_dir": str(out / label / f"seed{seed}"), "overrides": experiment["overrides"], **where}
+             "out_dir": str(out / label / f"seed{seed}"), "overrides": experiment["overrides"], **device_field(device)}
             for label, spec in methods.items() for seed in seeds]
     runner = SweepRunner() if runner is None else runner
 

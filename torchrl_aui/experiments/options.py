@@ -12,7 +12,7 @@ from ..io import read_jsonl
 from ..tasks.base import PLANNERS, Preset
 
 __all__ = ["PLANNER_FIELDS", "PRESET_FIELDS", "check_planner", "parse_planner", "parse_overrides",
-           "check_log_planner", "check_seeds", "check_gate_list", "check_gate_specs"]
+           "check_log_planner", "check_seeds", "check_gate_list", "check_gate_specs", "device_field"]
 
 PRESET_FIELDS = tuple(f.name for f in dataclasses.fields(Preset))
 """Every field of :class:`~torchrl_aui.tasks.Preset`: what training's ``--set`` (and ``overrides``) may change."""
@@ -183,3 +183,13 @@ def check_gate_specs(gates: Sequence[str]) -> dict[str, str]:
                              f"(one table row, one run folder); give each gate once")
         methods[label] = spec
     return methods
+
+
+def device_field(device) -> dict[str, str]:
+    """The jobs' ``"device"`` field: ``{}`` on the CPU (so CPU jobs stay as they were logged), else ``{"device": ...}``.
+
+    Examples:
+        >>> device_field("cpu"), device_field("cuda")
+        ({}, {'device': 'cuda'})
+    """
+    return {} if str(device) == "cpu" else {"device": str(device)}

@@ -252,8 +252,10 @@ class ReplanGate(TensorDictModuleBase):
         return getattr(self, self.threshold_name)
 
     def reset_counters(self) -> None:
-        """Zeroes :attr:`counters`: rows decided, rows evaluated by :meth:`trust`, model rows, seconds in :meth:`trust`."""
-        self.counters = {"rows": 0, "evaluated": 0, "model_rows": 0, "time": 0.0}
+        """Zeroes :attr:`counters`: rows decided, rows evaluated by :meth:`trust`, ensemble rows a gate spent
+        (``model_rows``) and their FLOPs (``flops``, rows times the ensemble's
+        :attr:`~torchrl_aui.models.ProbabilisticEnsemble.flops_per_row`), seconds in :meth:`trust`."""
+        self.counters = {"rows": 0, "evaluated": 0, "model_rows": 0, "flops": 0, "time": 0.0}
 
     # -------------------------------------------------------------- helpers
     def executed(self, td: TensorDictBase, name: str, step: torch.Tensor) -> torch.Tensor:

@@ -184,14 +184,8 @@ class ProjectionGate(ReplanGate):
                      termination_fn=planner.env.termination_fn, stats=True, noise_groups=noise_groups)
         rows = actions.shape[0] * P * actions.shape[1]
         self.counters["model_rows"] += rows
-        self.counters["flops"] = self.counters.get("flops", 0) + rows * model.flops_per_row
+        self.counters["flops"] += rows * model.flops_per_row
         return im
-
-    def reset_counters(self) -> None:
-        """Zeroes ``counters``: the base gate's, plus ``flops`` (``model_rows`` times the ensemble's
-        :attr:`~torchrl_aui.models.ProbabilisticEnsemble.flops_per_row`)."""
-        super().reset_counters()
-        self.counters["flops"] = 0
 
     # --------------------------------------------------------------- gating
     def window_length(self, step: torch.Tensor, horizon: int) -> torch.Tensor:

@@ -110,10 +110,9 @@ class ICEMPlanner(EnsemblePlannerBase):
     CEM. :attr:`counters` are CEM's; ``model_rows`` and ``flops`` count every
     candidate evaluated (fresh, kept and the mean) and the final rollout.
 
-    Under a :class:`~torchrl_aui.gated.GatedPlanner`, a replan of only some
-    rows of a batch plans them without their stored elites (the wrapper
-    passes the plan, its step and ``is_init`` only); a whole-batch replan,
-    as in a one-env rollout, keeps them.
+    Under a :class:`~torchrl_aui.gated.GatedPlanner` the stored elites are
+    one of :attr:`state_keys`, which the wrapper passes with a replan of only
+    some rows of a batch, so those rows keep them as a whole-batch replan does.
 
     Args:
         env: an :class:`~torchrl_aui.planners.EnsembleModelEnv`.
