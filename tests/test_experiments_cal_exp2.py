@@ -170,6 +170,17 @@ def test_run_exp2_and_its_report(exp2_runs, tmp_path, monkeypatch):
         exp2_report(out, tmp_path, baseline="PETS")
 
 
+def test_exp2_report_keeps_the_runs_it_remakes_from(exp2_runs, tmp_path):
+    report = exp2_runs.report(tmp_path / "docs", keep_runs=True)
+    kept = tmp_path / "docs" / "runs"
+    assert sorted(p.relative_to(kept).as_posix() for p in kept.rglob("*") if p.is_file()) == [
+        "Baseline/seed0/metrics.csv", "NSKIP2/seed0/metrics.csv", "experiment.json"]
+    again = exp2_report(kept, tmp_path / "again", keep_runs=True)  # from the copy alone
+    assert again.markdown == report.markdown and again.table_csv.read_text() == report.table_csv.read_text()
+    assert (tmp_path / "again" / "runs" / "experiment.json").read_text() == (kept / "experiment.json").read_text()
+    assert exp2_report(kept, tmp_path / "docs", keep_runs=True).markdown == report.markdown  # onto itself: no copy
+
+
 def test_exp2_resumes_a_run_mid_way_and_extends_it(exp2_runs, tmp_path):
     out = tmp_path / "runs"
     shutil.copytree(exp2_runs.out, out)

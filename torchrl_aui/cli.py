@@ -126,6 +126,8 @@ def report_arguments(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
     p.add_argument("--runs", required=True, help="the --out folder of exp2")
     p.add_argument("--out", default=None, help="default: <runs>/report")
     p.add_argument("--baseline", default="Baseline", help="the label the ratios are taken to (default Baseline)")
+    p.add_argument("--keep-runs", action="store_true",
+                   help="copy experiment.json and each run's metrics.csv to <out>/runs, from which the report remakes")
     _imports(p)
     return p
 
@@ -175,7 +177,7 @@ def _calibrate(args) -> None:
 
 
 def _report(args) -> None:
-    print(exp2_report(args.runs, args.out, baseline=args.baseline).markdown, end="")
+    print(exp2_report(args.runs, args.out, baseline=args.baseline, keep_runs=args.keep_runs).markdown, end="")
 
 
 COMMANDS = {

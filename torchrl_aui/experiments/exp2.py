@@ -17,6 +17,7 @@ from __future__ import annotations
 import csv
 import json
 import os
+import shutil
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Mapping, Sequence
@@ -69,9 +70,10 @@ class Exp2Result:
     experiment: dict
     records: list[dict]
 
-    def report(self, out: str | os.PathLike | None = None, *, baseline: str = "Baseline") -> "Exp2Report":
+    def report(self, out: str | os.PathLike | None = None, *, baseline: str = "Baseline",
+               keep_runs: bool = False) -> "Exp2Report":
         """:func:`exp2_report` of these runs."""
-        return exp2_report(self.out, out, baseline=baseline)
+        return exp2_report(self.out, out, baseline=baseline, keep_runs=keep_runs)
 
 
 def exp2_job(job: Mapping[str, Any]) -> dict:
@@ -379,13 +381,17 @@ class Exp2Report:
 
 
 def exp2_report(runs_dir: str | os.PathLike, out: str | os.PathLike | None = None, *,
-                baseline: str = "Baseline") -> Exp2Report:
+                baseline: str = "Baseline", keep_runs: bool = False) -> Exp2Report:
     """The table and figure of the Experiment II runs in ``runs_dir`` (as :func:`run_exp2` wrote them).
 
     Reads ``experiment.json`` and every (gate, seed) run's ``metrics.csv``,
     and writes ``table.md`` (:func:`exp2_markdown`), ``table.csv`` and
     ``exp2.png`` (:func:`plot_exp2`) to ``out`` (default ``<runs_dir>/report``).
-    On ``pets_cartpole`` the paper's numbers stand beside ours.
+    The paper's online numbers stand beside ours on the tasks it ran.
+
+    With ``keep_runs``, ``out/runs`` gets a copy of ``experiment.json`` and of
+    each run's ``metrics.csv`` (no checkpoints), so that ``exp2_report(out / "runs")``
+    remakes the same report from a few hundred kilobytes, e.g. in a repository.
 
     Raises:
         torchrl_aui.io.LoadError: no readable ``experiment.json``.
@@ -407,4 +413,11 @@ def exp2_report(runs_dir: str | os.PathLike, out: str | os.PathLike | None = Non
         writer.writeheader()
         writer.writerows({c: r[c] for c in EXP2_REPORT_COLUMNS} for r in table)
     plot_exp2(runs, base_ep, result.figure, experiment)
+    if keep_runs and (out / "runs").resolve() != root.resolve():
+        for label in experiment["methods"]:
+            for seed in experiment["seeds"]:
+                dest = out / "runs" / label / f"seed{seed}"
+                dest.mkdir(parents=True, exist_ok=True)
+                shutil.copyfile(root / label / f"seed{seed}" / "metrics.csv", dest / "metrics.csv")
+        shutil.copyfile(root / "experiment.json", out / "runs" / "experiment.json")
     return result
