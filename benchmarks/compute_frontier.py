@@ -1,7 +1,10 @@
-"""Reward per planning compute on Cartpole: PETS-CEM, iCEM, N-Skip and FSA on each (issue #14, item 3).
+"""Reward per planning compute: PETS-CEM, iCEM, N-Skip and an adaptive gate on each (issue #14, item 3).
 
     python benchmarks/compute_frontier.py --checkpoint runs/pets_cartpole/seed0/checkpoint.pt \\
         --seeds 0 1 2 3 4 5 6 7 8 9 --workers 2 --out runs/compute_frontier --reuse runs/icem_vs_cem
+    python benchmarks/compute_frontier.py --checkpoint runs/exp2_reacher/Baseline/seed0/checkpoint.pt \\
+        --task reacher --gates baseline nskip:n=3 nskip:n=4 fut:beta=15.53,lookahead=1 \\
+        --out runs/compute_frontier_reacher --figure docs/results/compute_frontier_reacher.png
 
 Every planner runs the same Experiment I episodes under every gate
 (:func:`torchrl_aui.experiments.run_exp1`, env seed 10000 + seed, one folder
@@ -25,9 +28,14 @@ log with the ``baseline`` episodes of ``DIR/<icem_vs_cem setting>/episodes.jsonl
 (the same job keys and planner config) when its own log is missing, so those
 episodes are not run twice.
 
+The CSV holds one task's rows per ``--task``: rows of other tasks already in
+it are kept, those of this task replaced.
+
 The goal (issue #14): >= 98 % of PETS-CEM's reward at <= 10 % of its planning
-FLOPs per episode. The report names the highest-reward point within 10 % of
-the FLOPs and the cheapest point at >= 98 % of the reward.
+FLOPs per episode, with negative rewards (Reacher's costs) read as a cost of at
+most 1/0.98 times PETS-CEM's (:func:`torchrl_aui.analysis.relative_reward`).
+The report names the highest-reward point within 10 % of the FLOPs and the
+cheapest point at >= 98 % of the reward.
 """
 from __future__ import annotations
 
@@ -40,6 +48,7 @@ import statistics
 import sys
 from pathlib import Path
 
+from torchrl_aui.analysis import relative_reward
 from torchrl_aui.experiments import SweepRunner, parse_overrides, run_exp1
 from torchrl_aui.experiments.options import PLANNER_FIELDS
 
@@ -70,7 +79,7 @@ COLUMNS = ("task", "planner", "gate", "seeds", "reward_mean", "reward_std", "flo
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=__doc__.split("\n", 1)[0])
     p.add_argument("--checkpoint", default="runs/pets_cartpole/seed0/checkpoint.pt",
-                   help="a Cartpole checkpoint of torchrl-aui train")
+                   help="a checkpoint of torchrl-aui train or of an exp2 run")
     p.add_argument("--seeds", type=int, nargs="+", default=list(range(10)), help="episode seeds (paired)")
     p.add_argument("--gates", nargs="+", default=list(GATES), help="gate specs (baseline is always run)")
     p.add_argument("--set", dest="sets", nargs="*", default=[], metavar="KEY=VALUE",
@@ -109,10 +118,10 @@ def best_points(rows: list[dict]) -> dict:
     """The highest-reward row within :data:`FLOPS_GOAL` of the FLOPs and the cheapest at :data:`REWARD_GOAL` reward."""
     ref = next(r for r in rows if (r["planner"], r["gate"]) == REFERENCE)
     cheap = [r for r in rows if r["flops_ratio_vs_pets_cem"] <= FLOPS_GOAL]
-    good = [r for r in rows if r["reward_mean"] >= REWARD_GOAL * ref["reward_mean"]]
+    good = [r for r in rows if relative_reward(r["reward_mean"], ref["reward_mean"]) >= REWARD_GOAL]
     best_cheap = max(cheap, key=lambda r: r["reward_mean"], default=None)
     cheapest_good = min(good, key=lambda r: r["flops_per_episode"], default=None)
-    met = best_cheap is not None and best_cheap["reward_mean"] >= REWARD_GOAL * ref["reward_mean"]
+    met = best_cheap is not None and relative_reward(best_cheap["reward_mean"], ref["reward_mean"]) >= REWARD_GOAL
     return {"reference": ref, "best_within_flops": best_cheap, "cheapest_at_reward": cheapest_good, "met": met}
 
 
@@ -134,7 +143,8 @@ def plot(rows: list[dict], path: str | Path) -> Path:
             below = near["reward_mean"] > r["reward_mean"]
             ax.annotate(r["gate"], (r["flops_per_episode"], r["reward_mean"]), textcoords="offset points",
                         xytext=(5, -12 if below else 5), fontsize=8)
-    ax.axhline(REWARD_GOAL * ref["reward_mean"], color="grey", ls="--", lw=1, label="98 % of PETS-CEM")
+    floor = ref["reward_mean"] * (REWARD_GOAL if ref["reward_mean"] > 0 else 1 / REWARD_GOAL)
+    ax.axhline(floor, color="grey", ls="--", lw=1, label="98 % of PETS-CEM")
     ax.axvline(FLOPS_GOAL * ref["flops_per_episode"], color="grey", ls=":", lw=1, label="10 % of its FLOPs")
     ax.set_xscale("log")
     ax.xaxis.set_major_locator(matplotlib.ticker.LogLocator(subs=(1, 2, 5)))
@@ -149,6 +159,23 @@ def plot(rows: list[dict], path: str | Path) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=120)
     plt.close(fig)
+    return path
+
+
+def write_rows(path: str | Path, rows: list[dict]) -> Path:
+    """Writes ``rows`` (one task's) to the CSV at ``path``, keeping the rows of other tasks already there."""
+    path = Path(path)
+    tasks = {r["task"] for r in rows}
+    kept = []
+    if path.exists():
+        with open(path, newline="") as f:
+            kept = [r for r in csv.DictReader(f) if r["task"] not in tasks]
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=COLUMNS)
+        writer.writeheader()
+        writer.writerows(kept)
+        writer.writerows({k: f"{v:.6g}" if isinstance(v, float) else v for k, v in row.items()} for row in rows)
     return path
 
 
@@ -179,22 +206,20 @@ def main(argv=None) -> list[dict]:
                                             key=lambda r: r["seed"])
     ref_flops = statistics.fmean(r["plan_flops"] + r["gate_flops"] for r in records[REFERENCE])
     rows = [summarise(planner, gate, recs, ref_flops, args.task) for (planner, gate), recs in records.items()]
-    Path(args.csv).parent.mkdir(parents=True, exist_ok=True)
-    with open(args.csv, "w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=COLUMNS)
-        writer.writeheader()
-        writer.writerows({k: f"{v:.6g}" if isinstance(v, float) else v for k, v in row.items()} for row in rows)
+    write_rows(args.csv, rows)
     plot(rows, args.figure)
     ref = rows[0]
     for row in rows:
         print(f"{row['planner']:>5} {row['gate']:>10}: reward {row['reward_mean']:.2f} ± {row['reward_std']:.2f} "
-              f"({row['reward_mean'] / ref['reward_mean']:.1%} of PETS-CEM), {row['flops_per_episode']:.3g} FLOPs "
+              f"({relative_reward(row['reward_mean'], ref['reward_mean']):.1%} of PETS-CEM), "
+              f"{row['flops_per_episode']:.3g} FLOPs "
               f"({row['flops_ratio_vs_pets_cem']:.3f}), replan rate {row['replan_rate']:.3f}")
     best = best_points(rows)
     for name in ("best_within_flops", "cheapest_at_reward"):
         r = best[name]
         print(f"{name}: " + ("none" if r is None else f"{r['planner']} {r['gate']}: "
-                                                       f"{r['reward_mean'] / ref['reward_mean']:.1%} reward at "
+                                                       f"{relative_reward(r['reward_mean'], ref['reward_mean']):.1%}"
+                                                       " reward at "
                                                        f"{r['flops_ratio_vs_pets_cem']:.3f} of the FLOPs"))
     print(f"goal {'met' if best['met'] else 'missed'}; wrote {args.csv} and {args.figure}")
     return rows

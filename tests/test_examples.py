@@ -215,6 +215,25 @@ def test_compute_frontier_writes_one_row_per_planner_and_gate(checkpoint, tmp_pa
     assert all(r["task"] == "point1d" and r["seeds"] == "1" for r in read) and figure.stat().st_size > 0
     assert "goal " in capsys.readouterr().out
     assert bench.main(args) == rows  # resumed from the logs: nothing run again
+    bench.main([a if a != "point1d" else "other" for a in args])  # another task's rows join the same CSV
+    with open(table) as f:
+        assert [r["task"] for r in csv.DictReader(f)] == ["point1d"] * 4 + ["other"] * 4
+
+
+def test_compute_frontier_reads_negative_rewards_as_costs():
+    bench = _load_benchmark("compute_frontier")
+
+    def row(planner, gate, reward, ratio):
+        return {"planner": planner, "gate": gate, "reward_mean": reward, "flops_per_episode": ratio * 1e12,
+                "flops_ratio_vs_pets_cem": ratio}
+
+    rows = [row("cem", "baseline", -50.0, 1.0), row("icem", "nskip:n=3", -50.9, 0.06),
+            row("icem", "nskip:n=5", -51.5, 0.04)]
+    best = bench.best_points(rows)  # -50.9 is a cost 1.018 times PETS-CEM's (within 1/0.98), -51.5 is 1.03
+    assert best["met"] and best["best_within_flops"]["gate"] == "nskip:n=3"
+    assert best["cheapest_at_reward"]["gate"] == "nskip:n=3"
+    rows[1]["reward_mean"] = -52.0
+    assert not bench.best_points(rows)["met"]
 
 
 def _run_shell_benchmark(name, *args, cwd):

@@ -15,7 +15,7 @@ import torch
 from . import keys as K
 
 __all__ = ["EXP1_COLUMNS", "EXP2_COLUMNS", "exp1_row", "exp2_row", "skip_runs", "prediction_errors",
-           "MissingRunsError", "interpolate_reward", "paired_vs_nskip", "paired_episodes"]
+           "MissingRunsError", "interpolate_reward", "paired_vs_nskip", "paired_episodes", "relative_reward"]
 
 EXP1_COLUMNS = ("Rw", "RwSTD", "Rc", "RcSTD", "RcPer", "i mean", "i STD", "RwMin", "RwMax", "wall [s]")
 EXP2_COLUMNS = ("Rw", "RwSTD", "RcPer@Max", "EpN@Max", "RelEp#@Max", "RelPlan@Max", "RcPer", "plan time [s]", "wall [s]")
@@ -126,6 +126,31 @@ def exp2_row(runs: Mapping[int, Sequence[Mapping]], baseline_episode_time: float
         "RelEp#@Max": mean(cols["RelEp#@Max"]), "RelPlan@Max": mean(cols["RelPlan@Max"]),
         "RcPer": mean(cols["RcPer"]), "plan time [s]": mean(cols["plan"]), "wall [s]": mean(cols["wall"]),
     }
+
+
+def relative_reward(reward: float, reference: float) -> float:
+    """``reward`` as a fraction of ``reference``, read for a cost where the reference is negative.
+
+    Cartpole's rewards are positive and ``reward / reference`` says how much
+    of it is kept. Reacher's and Pusher's are costs (negative), and their
+    ratio grows as the reward gets worse; there the fraction is
+    ``reference / reward``, so 0.95 means a cost 1/0.95 times the
+    reference's. A non-negative reward against a negative reference is
+    ``inf`` (better than any fraction).
+
+    Examples:
+        >>> relative_reward(171.0, 180.0)
+        0.95
+        >>> round(relative_reward(-50.0, -47.5), 3)
+        0.95
+        >>> relative_reward(1.0, -47.5)
+        inf
+    """
+    if reference > 0:
+        return reward / reference
+    if reference < 0:
+        return reference / reward if reward < 0 else math.inf
+    raise ValueError("relative_reward needs a non-zero reference reward")
 
 
 def interpolate_reward(curve: Sequence[tuple[float, float]], rate: float) -> float:
