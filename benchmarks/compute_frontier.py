@@ -3,8 +3,8 @@
     python benchmarks/compute_frontier.py --checkpoint runs/pets_cartpole/seed0/checkpoint.pt \\
         --seeds 0 1 2 3 4 5 6 7 8 9 --workers 2 --out runs/compute_frontier --reuse runs/icem_vs_cem
     python benchmarks/compute_frontier.py --checkpoint runs/exp2_reacher/Baseline/seed0/checkpoint.pt \\
-        --task reacher --gates baseline nskip:n=3 nskip:n=4 fut:beta=15.53,lookahead=1 \\
-        --out runs/compute_frontier_reacher --figure docs/results/compute_frontier_reacher.png
+        --task reacher --gates baseline nskip:n=3 nskip:n=4 nskip:n=9 fut:beta=15.53,lookahead=1 \\
+        --workers 1 --out runs/compute_frontier_reacher --figure docs/results/compute_frontier_reacher.png
 
 Every planner runs the same Experiment I episodes under every gate
 (:func:`torchrl_aui.experiments.run_exp1`, env seed 10000 + seed, one folder
