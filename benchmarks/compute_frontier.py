@@ -51,6 +51,7 @@ from pathlib import Path
 from torchrl_aui.analysis import relative_reward
 from torchrl_aui.experiments import SweepRunner, parse_overrides, run_exp1
 from torchrl_aui.experiments.options import PLANNER_FIELDS
+from torchrl_aui.gates import gate_label
 
 
 def _icem_vs_cem():
@@ -141,7 +142,7 @@ def plot(rows: list[dict], path: str | Path) -> Path:
             near = min((o for o in rs if o is not r), default=r,
                        key=lambda o: abs(math.log(o["flops_per_episode"] / r["flops_per_episode"])))
             below = near["reward_mean"] > r["reward_mean"]
-            ax.annotate(r["gate"], (r["flops_per_episode"], r["reward_mean"]), textcoords="offset points",
+            ax.annotate(gate_label(r["gate"]), (r["flops_per_episode"], r["reward_mean"]), textcoords="offset points",
                         xytext=(5, -12 if below else 5), fontsize=8)
     floor = ref["reward_mean"] * (REWARD_GOAL if ref["reward_mean"] > 0 else 1 / REWARD_GOAL)
     ax.axhline(floor, color="grey", ls="--", lw=1, label="98 % of PETS-CEM")
