@@ -172,7 +172,7 @@ def run_exp2(task: str, gates: Sequence[str], seeds: Sequence[int], *, preset: s
     out.mkdir(parents=True, exist_ok=True)
     (out / "experiment.json").write_text(json.dumps(experiment, indent=2))
     jobs = [{"task": task, "preset": preset, "episodes": episodes, "seed": seed, "gate": spec, "label": label,
-             "out_dir": str(out / label / f"seed{seed}"), "overrides": experiment["overrides"], **device_field(device)}
+             "out_dir": str(_run_dir(out, label, seed)), "overrides": experiment["overrides"], **device_field(device)}
             for label, spec in methods.items() for seed in seeds]
     runner = SweepRunner() if runner is None else runner
 
@@ -189,6 +189,11 @@ def run_exp2(task: str, gates: Sequence[str], seeds: Sequence[int], *, preset: s
 
 # ------------------------------------------------------------------------------- the report
 
+def _run_dir(root: str | os.PathLike, label: str, seed: int) -> Path:
+    """The folder of one (gate label, seed) run under an experiment's ``root``: ``root/<label>/seed<seed>``."""
+    return Path(root) / label / f"seed{seed}"
+
+
 def read_runs(root: str | os.PathLike, methods: Sequence[str], seeds: Sequence[int],
               episodes: int) -> dict[str, dict[int, list[dict]]]:
     """The metrics rows of every run, ``{label: {seed: rows}}``: the random and ``episodes`` planner episodes each.
@@ -203,7 +208,7 @@ def read_runs(root: str | os.PathLike, methods: Sequence[str], seeds: Sequence[i
     for label in methods:
         runs[label] = {}
         for seed in seeds:
-            path = root / label / f"seed{seed}" / "metrics.csv"
+            path = _run_dir(root, label, seed) / "metrics.csv"
             rows = []
             if path.exists():
                 with open(path) as f:
@@ -414,10 +419,10 @@ def exp2_report(runs_dir: str | os.PathLike, out: str | os.PathLike | None = Non
         writer.writerows({c: r[c] for c in EXP2_REPORT_COLUMNS} for r in table)
     plot_exp2(runs, base_ep, result.figure, experiment)
     if keep_runs and (out / "runs").resolve() != root.resolve():
-        for label in experiment["methods"]:
-            for seed in experiment["seeds"]:
-                dest = out / "runs" / label / f"seed{seed}"
+        for label, by_seed in runs.items():
+            for seed in by_seed:
+                dest = _run_dir(out / "runs", label, seed)
                 dest.mkdir(parents=True, exist_ok=True)
-                shutil.copyfile(root / label / f"seed{seed}" / "metrics.csv", dest / "metrics.csv")
+                shutil.copyfile(_run_dir(root, label, seed) / "metrics.csv", dest / "metrics.csv")
         shutil.copyfile(root / "experiment.json", out / "runs" / "experiment.json")
     return result
