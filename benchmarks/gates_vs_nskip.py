@@ -24,7 +24,9 @@ Three phases, each resumable (finished work is appended to a jsonl file in
    gets the grid threshold that :func:`~torchrl_aui.gates.pooled_threshold`
    chooses from all of them: a search per target stops at the first value
    within the tolerance, which can lie beyond a cliff that the rate does not
-   show (FSA on Cartpole).
+   show (FSA on Cartpole). ``--grid-gates`` limits the grid to some of the
+   families (thresholds of different gates have different scales); the
+   others are searched per target.
 2. **Episodes.** PETS, N-Skip for every ``--nskip`` n, each calibrated gate
    and each ``--fixed`` spec (a gate with its threshold set, e.g. the paper's
    rows at the paper's β) run on the same episodes, one per seed of the
@@ -112,12 +114,12 @@ def grid_calibrations(args, planner_cfg: dict, out: Path, done: set) -> list[dic
     measured = read_jsonl(grid_log, what="grid log")
     have = {(g["family"], g["initial"]) for g in measured}
     todo = [(args.checkpoint, fam, 0.5, planner_cfg, args.calibration_episodes, 1, args.calibration_seed, value,
-             args.tolerance) for fam in args.gates for value in args.grid if (fam, value) not in have]
+             args.tolerance) for fam in grid_families(args) for value in args.grid if (fam, value) not in have]
     for rec in tqdm(_pool_map(_calibrate_star, todo, args.workers), total=len(todo), desc="grid"):
         measured.append(rec)
         append_jsonl(grid_log, rec)
     chosen = []
-    for fam in args.gates:
+    for fam in grid_families(args):
         points = [tuple(g["history"][0]) for g in measured if g["family"] == fam]
         for target in args.targets:
             if (fam, target) in done:
@@ -129,6 +131,11 @@ def grid_calibrations(args, planner_cfg: dict, out: Path, done: set) -> list[dic
             append_jsonl(out / "calibration.jsonl", rec)
             chosen.append(rec)
     return chosen
+
+
+def grid_families(args) -> list[str]:
+    """The families that ``--grid`` calibrates: ``--grid-gates``, or every ``--gates`` family when it is empty."""
+    return args.grid_gates or (args.gates if args.grid else [])
 
 
 def _calibrate_star(args):
@@ -248,9 +255,12 @@ def plot(out: Path, rows: list[dict], by_spec: dict, nskip_specs: list[str], pap
         _draw(ax, rows, by_spec, nskip_specs, paper)
     axes[0].set_title("gates at calibrated rates against N-Skip")
     axes[0].legend(fontsize=6.5, loc="lower right")
-    axes[1].set_ylim(160, 180)
-    axes[1].set_xlim(14, 105)
-    axes[1].set_title("the same, rewards above 160")
+    top = next((r["reward_mean"] for r in rows if r["method"] == "baseline"), None)
+    if top is not None:
+        span = 0.12 * abs(top) if top < 0 else 0.1 * top  # Cartpole (177): 160-180
+        axes[1].set_ylim(top - span, top + 0.2 * span)
+        axes[1].set_title(f"the same, rewards above {top - span:.0f}")
+    axes[1].set_xlim(9, 105)
     fig.tight_layout()
     fig.savefig(out / "reward_vs_rate.png", dpi=120)
     plt.close(fig)
@@ -279,6 +289,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--grid", type=float, nargs="*", default=[],
                    help="instead of a search per target: run every family once at each of these thresholds on "
                         "the calibration episodes and choose each target's by a monotone fit of all of them")
+    p.add_argument("--grid-gates", nargs="*", default=[],
+                   help="the --gates families that --grid calibrates (default: all); the others are searched "
+                        "per target")
     p.add_argument("--initial-from", default=None,
                    help="beta_for_rate.csv of benchmarks/gate_readings.py: its open-loop threshold for a family "
                         "and target, where it has one, is the first one tried")
@@ -298,8 +311,12 @@ def main(argv=None):
         planner_cfg = check_planner(parse_overrides(args.sets, PLANNER_FIELDS))
     except ValueError as err:
         p.error(str(err))
-    for family in args.gates:
-        make_gate(with_threshold(family, args.initial))  # fail early on a bad spec
+    if set(args.grid_gates) - set(args.gates):
+        p.error(f"--grid-gates {sorted(set(args.grid_gates) - set(args.gates))} are not among --gates")
+    if args.grid_gates and not args.grid:
+        p.error("--grid-gates needs --grid values")
+    for family in args.gates:  # fail early on a bad spec
+        make_gate(with_threshold(family, args.grid[0] if family in grid_families(args) else args.initial))
     for spec in args.fixed:
         make_gate(spec)
     out = Path(args.out)
@@ -322,7 +339,7 @@ def main(argv=None):
         calibrations += grid_calibrations(args, planner_cfg, out, done)
     todo = [(args.checkpoint, fam, t, planner_cfg, args.calibration_episodes, args.calibration_iterations,
              args.calibration_seed, guesses.get((fam, t), args.initial), args.tolerance)
-            for fam in args.gates for t in args.targets if (fam, t) not in done and not args.grid]
+            for fam in args.gates for t in args.targets if (fam, t) not in done and fam not in grid_families(args)]
     for rec in tqdm(_pool_map(_calibrate_star, todo, args.workers), total=len(todo), desc="calibration"):
         calibrations.append(rec)
         append_jsonl(cal_log, rec)

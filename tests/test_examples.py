@@ -142,6 +142,23 @@ def test_gates_vs_nskip_grid_chooses_each_target_by_a_monotone_fit(checkpoint, t
     assert len((tmp_path / "calibration.jsonl").read_text().splitlines()) == 2
 
 
+def test_gates_vs_nskip_grid_gates_grids_some_families_and_searches_the_others(checkpoint, tmp_path, capsys):
+    bench = _load_benchmark("gates_vs_nskip")
+    args = ["--checkpoint", checkpoint, "--seeds", "0", "--out", str(tmp_path), "--gates", "cb", "fut:lookahead=1",
+            "--grid", "0.1", "10", "--grid-gates", "cb", "--targets", "0.5", "--nskip", "1",
+            "--calibration-episodes", "1", "--calibration-iterations", "1", "--initial", "2"]
+    bench.main(args)
+    grid = [json.loads(line) for line in (tmp_path / "grid.jsonl").read_text().splitlines()]
+    assert {g["family"] for g in grid} == {"cb"}  # FUT's β is never tried at CB's grid values
+    calibration = {c["family"]: c for c in map(json.loads, (tmp_path / "calibration.jsonl").read_text().splitlines())}
+    assert calibration["cb"]["rule"] == "grid, pooled_threshold"
+    assert "rule" not in calibration["fut:lookahead=1"] and calibration["fut:lookahead=1"]["initial"] == 2.0
+    for bad in (["--grid-gates", "fsa"], ["--grid", "--grid-gates", "cb"]):
+        with pytest.raises(SystemExit):
+            bench.main([*args, *bad])
+        assert "--grid-gates" in capsys.readouterr().err
+
+
 def test_gate_readings_scores_every_reading_on_the_same_plans(checkpoint, tmp_path):
     import csv
 
