@@ -1,7 +1,8 @@
 """Reward per planning compute: PETS-CEM, iCEM, N-Skip and an adaptive gate on each (issue #14, item 3).
 
-    python benchmarks/compute_frontier.py --checkpoint runs/pets_cartpole/seed0/checkpoint.pt \\
-        --seeds 0 1 2 3 4 5 6 7 8 9 --workers 2 --out runs/compute_frontier --reuse runs/icem_vs_cem
+    python benchmarks/compute_frontier.py --checkpoint runs/exp1_model/h200/checkpoint_ep25.pt \\
+        --gates baseline nskip:n=3 nskip:n=5 nskip:n=9 fsa:c=0.9647 \\
+        --workers 1 --out runs/compute_frontier_exp1 --reuse runs/icem_vs_cem_exp1
     python benchmarks/compute_frontier.py --checkpoint runs/exp2_reacher/Baseline/seed0/checkpoint.pt \\
         --task reacher --gates baseline nskip:n=3 nskip:n=4 nskip:n=9 fut:beta=15.53,lookahead=1 \\
         --workers 1 --out runs/compute_frontier_reacher --figure docs/results/compute_frontier_reacher.png
@@ -20,6 +21,9 @@ the checkpoint's model. Settings, fixed before any reward was seen:
   ``nskip:n=5`` and ``fsa:c=0.9``. FSA is the adaptive gate: the best one in
   docs/results.md's "comparison that decides" at 20-40 % replanning, where
   ``c=0.9`` replans about a quarter of the steps; chosen before running.
+  On the Experiment I model (the first command) FSA runs at ``c=0.9647``,
+  the 15 % threshold of that comparison's grid rule (docs/results.md says
+  what had been seen when it was chosen).
 
 FLOPs per episode are the planner's plus the gate's (``plan_flops +
 gate_flops`` of the records), averaged over seeds; ``flops_ratio_vs_pets_cem``
