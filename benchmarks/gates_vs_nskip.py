@@ -201,9 +201,37 @@ def report(out: Path, calibrations: list[dict], episodes: list[dict], fixed_spec
     return rows
 
 
-def _draw(ax, rows: list[dict], by_spec: dict, nskip_specs: list[str], paper: dict) -> None:
-    import numpy as np
+#: the differences panel is linear within this many reward units of 0 and logarithmic beyond
+DIFF_LINEAR = 5.0
+
+
+def _families(rows: list[dict]) -> dict[str, list[dict]]:
+    """The non-baseline rows by method, each family sorted by replanning rate."""
+    families = defaultdict(list)
+    for r in rows:
+        if r["method"] != "baseline":
+            families[r["method"]].append(r)
+    return {fam: sorted(rs, key=lambda r: r["replan_rate"]) for fam, rs in families.items()}
+
+
+def _rate_axis(ax) -> None:
     from matplotlib.ticker import NullFormatter
+
+    ax.set_xscale("log")
+    ax.set_xticks([5, 10, 15, 20, 30, 40, 50, 100])
+    ax.set_xticklabels(["5", "10", "15", "20", "30", "40", "50", "100"])
+    ax.xaxis.set_minor_formatter(NullFormatter())
+    ax.set_xlabel("replanning rate [% of steps] (log)")
+    ax.grid(alpha=0.3)
+
+
+def _style(fam: str, n: int) -> dict:
+    fixed = fam.endswith("(fixed)")
+    return {"marker": "*" if fixed else "o", "ms": 6 if fixed else 4, "capsize": 2, "ls": "-" if n > 1 else "none"}
+
+
+def _draw_rewards(ax, families: dict, colors: dict, by_spec: dict, nskip_specs: list[str], paper: dict) -> None:
+    import numpy as np
 
     pts = []
     for spec in ["baseline", *nskip_specs]:
@@ -216,16 +244,9 @@ def _draw(ax, rows: list[dict], by_spec: dict, nskip_specs: list[str], paper: di
         x, y, s = map(np.array, zip(*pts))
         ax.plot(x * 100, y, "k--s", ms=4, label="N-Skip (ours)")
         ax.fill_between(x * 100, y - s, y + s, color="k", alpha=0.08)
-    families = defaultdict(list)
-    for r in rows:
-        if r["method"] != "baseline":
-            families[r["method"]].append(r)
     for fam, rs in families.items():
-        rs.sort(key=lambda r: r["replan_rate"])
-        marker = "*" if fam.endswith("(fixed)") else "o"
         ax.errorbar([r["replan_rate"] * 100 for r in rs], [r["reward_mean"] for r in rs],
-                    yerr=[r["reward_std"] for r in rs], marker=marker, ms=6 if marker == "*" else 4, capsize=2,
-                    label=fam, ls="-" if len(rs) > 1 else "none")
+                    yerr=[r["reward_std"] for r in rs], color=colors[fam], label=fam, **_style(fam, len(rs)))
     pn = sorted((v[3], v[0]) for k, v in paper.items() if k.startswith(("NSKIP", "Baseline")))
     if pn:
         ax.plot([p[0] * 100 for p in pn], [p[1] for p in pn], ":", color="gray", marker="s", ms=3,
@@ -235,32 +256,46 @@ def _draw(ax, rows: list[dict], by_spec: dict, nskip_specs: list[str], paper: di
             ax.plot(paper[key][3] * 100, paper[key][0], "P", ms=9, color="gray", mfc="none")
             ax.annotate(f"{key} (paper)", (paper[key][3] * 100, paper[key][0]), fontsize=7,
                         xytext=(4, -10), textcoords="offset points")
-    ax.set_xscale("log")
-    ax.set_xticks([5, 10, 15, 20, 30, 40, 50, 100])
-    ax.set_xticklabels(["5", "10", "15", "20", "30", "40", "50", "100"])
-    ax.xaxis.set_minor_formatter(NullFormatter())
-    ax.set_xlabel("replanning rate [% of steps] (log)")
+    _rate_axis(ax)
     ax.set_ylabel("episode reward (mean ± std over paired seeds)")
-    ax.grid(alpha=0.3)
+
+
+def _draw_differences(ax, families: dict, colors: dict) -> None:
+    from matplotlib.ticker import NullFormatter
+
+    ax.axhline(0.0, color="k", lw=1, ls="--", label="N-Skip at the same rate")
+    for fam, rs in families.items():
+        rs = [r for r in rs if not math.isnan(r["diff_mean"])]
+        if not rs:
+            continue
+        ax.errorbar([r["replan_rate"] * 100 for r in rs], [r["diff_mean"] for r in rs],
+                    yerr=[[r["diff_mean"] - r["diff_ci_low"] for r in rs], [r["diff_ci_high"] - r["diff_mean"] for r in rs]],
+                    color=colors[fam], label=fam, **_style(fam, len(rs)))
+    _rate_axis(ax)
+    ax.set_yscale("symlog", linthresh=DIFF_LINEAR)
+    low, high = ax.get_ylim()
+    ticks = [t for t in (-300, -100, -30, -10, -5, -2, 0, 2, 5, 10, 30, 100) if low <= t <= high]
+    ax.set_yticks(ticks)
+    ax.set_yticklabels([f"{t:+d}" if t else "0" for t in ticks])
+    ax.yaxis.set_minor_formatter(NullFormatter())
+    ax.set_ylabel(f"reward minus N-Skip's at the same rate (paired, 95 % CI;\nlinear within ±{DIFF_LINEAR:g}, log beyond)")
 
 
 def plot(out: Path, rows: list[dict], by_spec: dict, nskip_specs: list[str], paper: dict) -> None:
+    """``reward_vs_rate.png``: rewards against the rate, and each gate's paired difference from N-Skip."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    families = _families(rows)
+    colors = {fam: f"C{i % 10}" for i, fam in enumerate(families)}
     fig, axes = plt.subplots(1, 2, figsize=(13, 5.2), gridspec_kw={"width_ratios": [3, 2]})
-    for ax in axes:
-        _draw(ax, rows, by_spec, nskip_specs, paper)
+    _draw_rewards(axes[0], families, colors, by_spec, nskip_specs, paper)
+    _draw_differences(axes[1], families, colors)
     axes[0].set_title("gates at calibrated rates against N-Skip")
     axes[0].legend(fontsize=6.5, loc="lower right")
-    top = next((r["reward_mean"] for r in rows if r["method"] == "baseline"), None)
-    if top is not None:
-        span = 0.12 * abs(top) if top < 0 else 0.1 * top  # Cartpole (177): 160-180
-        axes[1].set_ylim(top - span, top + 0.2 * span)
-        axes[1].set_title(f"the same, rewards above {top - span:.0f}")
-    axes[1].set_xlim(9, 105)
+    axes[1].set_title("paired difference from N-Skip (> 0: the gate is better)")
     fig.tight_layout()
     fig.savefig(out / "reward_vs_rate.png", dpi=120)
     plt.close(fig)
