@@ -159,6 +159,34 @@ def test_gates_vs_nskip_grid_gates_grids_some_families_and_searches_the_others(c
         assert "--grid-gates" in capsys.readouterr().err
 
 
+def test_gates_vs_nskip_difference_panel_draws_each_comparable_row_with_its_interval():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    bench = _load_benchmark("gates_vs_nskip")
+    nan = float("nan")
+    rows = [{"method": "baseline", "replan_rate": 1.0, "diff_mean": 0.0, "diff_ci_low": 0.0, "diff_ci_high": 0.0},
+            {"method": "fsa", "replan_rate": 0.3, "diff_mean": 2.0, "diff_ci_low": 1.0, "diff_ci_high": 4.0},
+            {"method": "fsa", "replan_rate": 0.1, "diff_mean": -8.0, "diff_ci_low": -20.0, "diff_ci_high": 1.0},
+            {"method": "fsa", "replan_rate": 0.02, "diff_mean": nan, "diff_ci_low": nan, "diff_ci_high": nan},
+            {"method": "cb:c=1 (fixed)", "replan_rate": 0.01, "diff_mean": nan, "diff_ci_low": nan,
+             "diff_ci_high": nan}]
+    families = bench._families(rows)
+    assert list(families) == ["fsa", "cb:c=1 (fixed)"]
+    assert [r["replan_rate"] for r in families["fsa"]] == [0.02, 0.1, 0.3]
+    fig, ax = plt.subplots()
+    bench._draw_differences(ax, families, {"fsa": "C0", "cb:c=1 (fixed)": "C1"})
+    (bars,) = ax.containers  # the row outside N-Skip's rates and the all-NaN family are left out
+    x, y = bars.lines[0].get_data()
+    assert list(x) == [10.0, 30.0] and list(y) == [-8.0, 2.0]
+    segments = bars.lines[2][0].get_segments()
+    assert [(seg[0][1], seg[1][1]) for seg in segments] == [(-20.0, 1.0), (1.0, 4.0)]
+    assert ax.get_yscale() == "symlog"
+    plt.close(fig)
+
+
 def test_gate_readings_scores_every_reading_on_the_same_plans(checkpoint, tmp_path):
     import csv
 
