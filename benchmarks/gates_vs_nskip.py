@@ -268,8 +268,9 @@ def _draw_differences(ax, families: dict, colors: dict) -> None:
         rs = [r for r in rs if not math.isnan(r["diff_mean"])]
         if not rs:
             continue
-        ax.errorbar([r["replan_rate"] * 100 for r in rs], [r["diff_mean"] for r in rs],
-                    yerr=[[r["diff_mean"] - r["diff_ci_low"] for r in rs], [r["diff_ci_high"] - r["diff_mean"] for r in rs]],
+        below = [r["diff_mean"] - r["diff_ci_low"] for r in rs]
+        above = [r["diff_ci_high"] - r["diff_mean"] for r in rs]
+        ax.errorbar([r["replan_rate"] * 100 for r in rs], [r["diff_mean"] for r in rs], yerr=[below, above],
                     color=colors[fam], label=fam, **_style(fam, len(rs)))
     _rate_axis(ax)
     ax.set_yscale("symlog", linthresh=DIFF_LINEAR)
@@ -278,7 +279,8 @@ def _draw_differences(ax, families: dict, colors: dict) -> None:
     ax.set_yticks(ticks)
     ax.set_yticklabels([f"{t:+d}" if t else "0" for t in ticks])
     ax.yaxis.set_minor_formatter(NullFormatter())
-    ax.set_ylabel(f"reward minus N-Skip's at the same rate (paired, 95 % CI;\nlinear within ±{DIFF_LINEAR:g}, log beyond)")
+    ax.set_ylabel("reward minus N-Skip's at the same rate (paired, 95 % CI;\n"
+                  f"linear within ±{DIFF_LINEAR:g}, log beyond)")
 
 
 def plot(out: Path, rows: list[dict], by_spec: dict, nskip_specs: list[str], paper: dict) -> None:
