@@ -219,6 +219,26 @@ def test_trust_sees_only_evaluated_rows():
     assert td[K.GATE_REPLAN].squeeze(-1).tolist() == [[False, False, True], [False, True, False]]
 
 
+@pytest.mark.parametrize("max_age", [1, 3, H])
+def test_max_age_forces_a_replan_after_that_many_steps_and_trust_sees_only_younger_plans(max_age):
+    seen = []
+
+    class Trusting(ReplanGate):
+        def trust(self, td, step):
+            seen.extend(step.tolist())
+            return torch.ones_like(step, dtype=torch.bool), step.float()
+
+    steps = list(range(H))  # stored step k: the plan has been followed for k + 1 steps
+    td = Trusting().with_max_age(max_age)(make_td((H,), steps=steps))
+    assert td[K.GATE_REPLAN].squeeze(-1).tolist() == [k + 1 >= max_age for k in steps]
+    assert seen == [k + 1 for k in steps if k + 1 < max_age]
+    gate = make_gate(f"fsa:c=0.9,max_age={max_age}")
+    assert gate.max_age == max_age and make_gate("fsa:c=0.9").max_age is None
+    for bad in (0, 2.5, "x", True):
+        with pytest.raises(ValueError, match=r"gate spec 'nskip:n=3,max_age=.*max_age must be None or an integer"):
+            make_gate(f"nskip:n=3,max_age={bad}")
+
+
 # ----------------------------------------------------------- hand-computed
 def test_nskip_trusts_up_to_n():
     td = NSkip(2)(make_td((5,), steps=[0, 1, 2, 3, 4]))

@@ -78,7 +78,10 @@ class ReplanGate(TensorDictModuleBase):
     * ``is_init`` is true (the env was just reset),
     * there is no plan yet (no ``("plan", "action")`` / ``("plan", "step")``
       entry, or a negative step),
-    * the plan is used up (candidate index ``>= H``).
+    * the plan is used up (candidate index ``>= H``),
+    * the plan has been followed for :attr:`max_age` steps, when it is set
+      (:meth:`with_max_age`; off by default): any gate becomes "this gate, or
+      N-Skip(``max_age - 1``), whichever replans first".
 
     The other rows are gathered into one flat sub-batch and passed to
     :meth:`trust`, the one method a gate implements. Its score is written for
@@ -142,7 +145,29 @@ class ReplanGate(TensorDictModuleBase):
     def __init__(self):
         super().__init__()
         self._keys = dict(DEFAULT_GATE_KEYS)
+        self.max_age: int | None = None
         self.reset_counters()
+
+    def with_max_age(self, max_age: int | None) -> "ReplanGate":
+        """Forces a replan once a plan has been followed for ``max_age`` steps (``None``: only when used up).
+
+        Returns the gate. The spec parameter ``max_age`` of every gate sets it
+        (``make_gate("fsa:c=0.9,max_age=15")``).
+
+        Examples:
+            >>> import torch
+            >>> from tensordict import TensorDict
+            >>> from torchrl_aui.gates import NSkip
+            >>> td = TensorDict({("plan", "action"): torch.zeros(2, 8, 1),
+            ...                  ("plan", "step"): torch.tensor([[1], [2]])}, [2])
+            >>> NSkip(7).with_max_age(3)(td)["gate", "replan"].squeeze(-1).tolist()
+            [False, True]
+        """
+        whole = isinstance(max_age, (int, float)) and not isinstance(max_age, bool) and float(max_age).is_integer()
+        if max_age is not None and not (whole and max_age >= 1):
+            raise ValueError(f"{type(self).__name__}: max_age must be None or an integer >= 1, got {max_age!r}")
+        self.max_age = None if max_age is None else int(max_age)
+        return self
 
     # ------------------------------------------------------------------ keys
     def set_keys(self, **kwargs: NestedKey) -> "ReplanGate":
@@ -291,7 +316,7 @@ class ReplanGate(TensorDictModuleBase):
             reset = is_init.reshape(n).to(device=device, dtype=torch.bool)
             forced = forced | reset
             step = step.masked_fill(reset, 0)
-        forced = forced | (step >= horizon)
+        forced = forced | (step >= (horizon if self.max_age is None else min(horizon, self.max_age)))
         trusted = torch.zeros(n, dtype=torch.bool, device=device)
         score = torch.full((n,), float("nan"), device=device)
         specs = self.primer_specs()

@@ -105,6 +105,7 @@ def make_gate(spec: str | tuple[str, dict], **overrides) -> ReplanGate:
         raise KeyError(f"unknown gate {name!r}; known gates: {sorted(GATES) + ['baseline']}")
     cls = GATES[name]
     params.update(overrides)
+    max_age = params.pop("max_age", None)
     init = _init_params(cls)
     types = _param_types(init)
     accepted = list(types)
@@ -123,7 +124,7 @@ def make_gate(spec: str | tuple[str, dict], **overrides) -> ReplanGate:
             raise ValueError(f"gate spec {text!r}: gate {name!r}, parameter {key!r} must be "
                              f"{_NUMERIC[kind]}, got {value!r}; {name!r} takes {takes}")
     try:
-        return cls(**params)
+        return cls(**params).with_max_age(max_age)
     except (TypeError, ValueError) as err:
         raise type(err)(f"gate spec {text!r}: {err}") from err
 
