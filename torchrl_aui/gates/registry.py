@@ -109,10 +109,10 @@ def make_gate(spec: str | tuple[str, dict], **overrides) -> ReplanGate:
     init = _init_params(cls)
     types = _param_types(init)
     accepted = list(types)
-    takes = ", ".join(f"{k} ({t})" if t else k for k, t in types.items())
+    takes = ", ".join(f"{k} ({t})" if t else k for k, t in types.items()) + ", and max_age (int, every gate)"
     unknown = sorted(set(params) - set(accepted))
     if unknown:
-        raise TypeError(f"gate spec {text!r}: gate {name!r} takes {accepted}, got unknown {unknown}")
+        raise TypeError(f"gate spec {text!r}: gate {name!r} takes {accepted} and max_age, got unknown {unknown}")
     missing = [p.name for p in init if p.default is inspect.Parameter.empty and p.name not in params]
     if missing:
         raise TypeError(f"gate spec {text!r}: gate {name!r} needs {missing}; it takes {takes}")
