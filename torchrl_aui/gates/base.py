@@ -163,10 +163,7 @@ class ReplanGate(TensorDictModuleBase):
             >>> NSkip(7).with_max_age(3)(td)["gate", "replan"].squeeze(-1).tolist()
             [False, True]
         """
-        whole = isinstance(max_age, (int, float)) and not isinstance(max_age, bool) and float(max_age).is_integer()
-        if max_age is not None and not (whole and max_age >= 1):
-            raise ValueError(f"{type(self).__name__}: max_age must be None or an integer >= 1, got {max_age!r}")
-        self.max_age = None if max_age is None else int(max_age)
+        self.max_age = check_optional_count("max_age", max_age, type(self).__name__)
         return self
 
     # ------------------------------------------------------------------ keys
@@ -428,6 +425,16 @@ def level_label(name: str, params: dict, level: str = "c") -> str:
     """``NAME`` and the ``level`` parameter with two decimals, then any other parameter: ``FSA0.50,rule=gaussian``."""
     extra = "".join(f",{k}={v}" for k, v in params.items() if k != level)
     return f"{name.upper()}{float(params.get(level, 0)):.2f}{extra}"
+
+
+def check_optional_count(name: str, value, owner: str) -> int | None:
+    """``None``, or ``int(value)``; a ValueError unless it is a whole number >= 1 (not a bool)."""
+    if value is None:
+        return None
+    whole = isinstance(value, (int, float)) and not isinstance(value, bool) and float(value).is_integer()
+    if not (whole and value >= 1):
+        raise ValueError(f"{owner}: {name} must be None or an integer >= 1, got {value!r}")
+    return int(value)
 
 
 def check_nonnegative(name: str, value: float, owner: str) -> float:

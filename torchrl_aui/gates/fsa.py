@@ -4,7 +4,7 @@ from __future__ import annotations
 import torch
 from tensordict import TensorDictBase
 
-from .base import ReplanGate, check_nonnegative, level_label
+from .base import ReplanGate, check_nonnegative, check_optional_count, level_label
 
 __all__ = ["FSA"]
 
@@ -75,11 +75,9 @@ class FSA(ReplanGate):
         c = check_nonnegative("c", c, "FSA")
         if rule == "percentile" and not 0.0 < c <= 1.0:
             raise ValueError(f"FSA: with rule='percentile', c is a quantile level in (0, 1], got {c}")
-        if window is not None and (isinstance(window, bool) or int(window) != window or window < 1):
-            raise ValueError(f"FSA: window must be None or an integer >= 1, got {window!r}")
         self.c = c
         self.rule = rule
-        self.window = None if window is None else int(window)
+        self.window = check_optional_count("window", window, "FSA")
         self.register_buffer("errors", torch.zeros(0))
         self._thr = None
 

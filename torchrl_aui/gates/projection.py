@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import torch
 
 from ..planners.imagine import Imagination, check_particles, imagine
-from .base import ReplanGate, check_nonnegative, gather_steps
+from .base import ReplanGate, check_nonnegative, check_optional_count, gather_steps
 
 __all__ = ["ProjectionGate", "KLProjectionGate", "Window", "gaussian_kl", "REDUCTIONS", "ALIGNMENTS", "WINDOWS",
            "DIRECTIONS", "FLOORS"]
@@ -125,13 +125,11 @@ class ProjectionGate(ReplanGate):
         self.beta = check_nonnegative("beta", beta, name)
         if isinstance(lookahead, bool) or not isinstance(lookahead, numbers.Integral) or lookahead < 1:
             raise ValueError(f"{name}: lookahead must be an integer >= 1, got {lookahead!r}")
-        if particles is not None and (isinstance(particles, bool) or int(particles) != particles or particles < 1):
-            raise ValueError(f"{name}: particles must be None or an integer >= 1, got {particles!r}")
         self.lookahead = int(lookahead)
         self.reduce = _choice(name, "reduce", reduce, REDUCTIONS)
         self.align = _choice(name, "align", align, ALIGNMENTS)
         self.window = _choice(name, "window", window, WINDOWS)
-        self._particles = None if particles is None else int(particles)
+        self._particles = check_optional_count("particles", particles, name)
         object.__setattr__(self, "_planner", None)
         if planner is not None:
             self.bind(planner)
