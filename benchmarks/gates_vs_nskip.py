@@ -45,6 +45,7 @@ import csv
 import json
 import math
 import multiprocessing as mp
+import re
 from collections import defaultdict
 from pathlib import Path
 
@@ -225,6 +226,23 @@ def _rate_axis(ax) -> None:
     ax.grid(alpha=0.3)
 
 
+def _is_number(text: str) -> bool:
+    try:
+        float(text)
+    except ValueError:
+        return False
+    return True
+
+
+def _paper_families(families: dict) -> dict[str, str]:
+    """The paper's row-name prefix of each family (``FSA``, ``FUT01β``, ``BICHO20β``), first family first."""
+    prefixes = {}
+    for fam in families:
+        match = re.match(r"[A-Z]+(?:\d+β)?", gate_label(fam.removesuffix(" (fixed)")))
+        prefixes.setdefault(match.group(0), fam)
+    return prefixes
+
+
 def _style(fam: str, n: int) -> dict:
     fixed = fam.endswith("(fixed)")
     return {"marker": "*" if fixed else "o", "ms": 6 if fixed else 4, "capsize": 2, "ls": "-" if n > 1 else "none"}
@@ -251,9 +269,14 @@ def _draw_rewards(ax, families: dict, colors: dict, by_spec: dict, nskip_specs: 
     if pn:
         ax.plot([p[0] * 100 for p in pn], [p[1] for p in pn], ":", color="gray", marker="s", ms=3,
                 label="N-Skip (paper)")
+    for prefix, fam in _paper_families(families).items():
+        pts = sorted((v[3] * 100, v[0]) for k, v in paper.items()
+                     if k.startswith(prefix) and _is_number(k[len(prefix):]))
+        if pts:
+            ax.plot(*zip(*pts), ":P", ms=6, lw=1, color=colors[fam], mfc="none",
+                    label=f"{prefix.rstrip('β')} (paper)")
     for key in ("FUT01β4", "BICHO20β64"):
         if key in paper:
-            ax.plot(paper[key][3] * 100, paper[key][0], "P", ms=9, color="gray", mfc="none")
             ax.annotate(f"{key} (paper)", (paper[key][3] * 100, paper[key][0]), fontsize=7,
                         xytext=(4, -10), textcoords="offset points")
     _rate_axis(ax)

@@ -184,6 +184,34 @@ def test_gates_vs_nskip_difference_panel_draws_each_comparable_row_with_its_inte
     segments = bars.lines[2][0].get_segments()
     assert [(seg[0][1], seg[1][1]) for seg in segments] == [(-20.0, 1.0), (1.0, 4.0)]
     assert ax.get_yscale() == "symlog"
+
+def test_gates_vs_nskip_draws_the_papers_rows_of_each_family_we_ran():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from torchrl_aui.experiments import PAPER
+
+    bench = _load_benchmark("gates_vs_nskip")
+    families = {"fut:lookahead=1,scale=model": [], "fut:beta=4,lookahead=1 (fixed)": [],
+                "bicho:lookahead=10": [], "fsa:max_age=15": [], "gap:lookahead=25": []}
+    assert bench._paper_families(families) == {"FUT01β": "fut:lookahead=1,scale=model",
+                                               "BICHO10β": "bicho:lookahead=10", "FSA": "fsa:max_age=15",
+                                               "GAP25β": "gap:lookahead=25"}
+    fig, ax = plt.subplots()
+    bench._draw_rewards(ax, {}, {}, {}, [], PAPER["pets_pusher"])
+    assert [line.get_label() for line in ax.lines] == ["N-Skip (paper)"]  # nothing run, no gate rows
+    ax.clear()
+    colors = {fam: f"C{i}" for i, fam in enumerate(families)}
+    bench._draw_rewards(ax, {"bicho:lookahead=10": [], "fsa:max_age=15": []}, colors, {}, [], PAPER["pets_pusher"])
+    lines = {line.get_label(): line for line in ax.lines}
+    x, y = lines["BICHO10 (paper)"].get_data()
+    bicho = sorted((v[3] * 100, v[0]) for k, v in PAPER["pets_pusher"].items() if k.startswith("BICHO10β"))
+    assert list(zip(x, y)) == bicho and len(bicho) == 5
+    assert len(lines["FSA (paper)"].get_xdata()) == 2  # FSA0.50 and FSA0.90; no CB rows
+    plt.close(fig)
+
     plt.close(fig)
 
 
