@@ -11,7 +11,7 @@ import torch
 from tensordict import TensorDict
 
 from torchrl_aui import keys as K
-from torchrl_aui.gates import BICHO, CB, FSA, FUT, NSkip, ReplanGate, ReturnGap, gaussian_kl, make_gate
+from torchrl_aui.gates import BICHO, CB, FSA, FUT, NSkip, ReplanGate, ReturnGap, Spread, gaussian_kl, make_gate
 from torchrl_aui.gates.calibrate import pooled_threshold, threshold_for_rate
 from torchrl_aui.models import ProbabilisticEnsemble
 from torchrl_aui.planners import CEMPlanner, EnsembleModelEnv, ICEMPlanner
@@ -67,6 +67,7 @@ def make_td(batch=(3,), steps=None, is_init=None, seed=0):
         K.PLAN_OBS_LOC: torch.randn(*batch, H, O, generator=g),
         K.PLAN_OBS_SCALE: torch.rand(*batch, H, O, generator=g) + 0.5,
         K.PLAN_OBS_MODEL_SCALE: torch.rand(*batch, H, O, generator=g) + 0.2,
+        K.PLAN_OBS_EPISTEMIC: torch.rand(*batch, H, O, generator=g) + 0.1,
         K.PLAN_REWARD_LOC: torch.randn(*batch, H, 1, generator=g),
         K.PLAN_REWARD_SCALE: torch.rand(*batch, H, 1, generator=g) + 0.5,
         K.PLAN_STEP: steps,
@@ -91,6 +92,9 @@ GATES = {
                                    floor="relative", var_floor=1e-3),
     "gap": lambda p: ReturnGap(0.5, H, planner=p),
     "gap_state": lambda p: ReturnGap(0.5, 3, planner=p, reference="planned_state", reduce="mean"),
+    "spread": lambda p: Spread(1.2),
+    "spread_model": lambda p: Spread(0.8, uncertainty="model"),
+    "spread_epistemic": lambda p: Spread(0.6, uncertainty="epistemic"),
 }
 
 
@@ -143,7 +147,7 @@ class TestContract:
         renames = {
             "observation": "obs", "is_init": "reset", "plan_action": ("p", "a"),
             "plan_step": ("p", "i"), "obs_loc": ("p", "mu"), "obs_scale": ("p", "sd"),
-            "obs_model_scale": ("p", "msd"), "reward_loc": ("p", "rmu"), "reward_scale": ("p", "rsd"),
+            "obs_epistemic": ("p", "esd"), "obs_model_scale": ("p", "msd"), "reward_loc": ("p", "rmu"), "reward_scale": ("p", "rsd"),
             "replan": ("g", "r"), "score": ("g", "s"),
         }
         td = make_td((3,), steps=[0, 1, 2])
@@ -160,7 +164,8 @@ class TestContract:
 GATES_KEYS = {
     "observation": K.OBSERVATION, "is_init": K.IS_INIT, "plan_action": K.PLAN_ACTION,
     "plan_step": K.PLAN_STEP, "obs_loc": K.PLAN_OBS_LOC, "obs_scale": K.PLAN_OBS_SCALE,
-    "obs_model_scale": K.PLAN_OBS_MODEL_SCALE, "reward_loc": K.PLAN_REWARD_LOC, "reward_scale": K.PLAN_REWARD_SCALE,
+    "obs_epistemic": K.PLAN_OBS_EPISTEMIC, "obs_model_scale": K.PLAN_OBS_MODEL_SCALE,
+    "reward_loc": K.PLAN_REWARD_LOC, "reward_scale": K.PLAN_REWARD_SCALE,
 }
 
 
@@ -245,6 +250,24 @@ def test_nskip_trusts_up_to_n():
     assert td[K.GATE_REPLAN].squeeze(-1).tolist() == [False, False, True, True, True]
     assert td[K.GATE_SCORE].squeeze(-1).tolist() == [1.0, 2.0, 3.0, 4.0, 5.0]
     assert NSkip(0)(make_td((2,), steps=[0, 1]))[K.GATE_REPLAN].all()
+
+
+@pytest.mark.parametrize("uncertainty, key", [("total", K.PLAN_OBS_SCALE), ("epistemic", K.PLAN_OBS_EPISTEMIC),
+                                              ("model", K.PLAN_OBS_MODEL_SCALE)])
+def test_spread_fixes_each_plans_length_when_it_is_planned(uncertainty, key):
+    """Trust while ||std|| of the state the next action leads to is <= tau; the observation is never read."""
+    norms = torch.tensor([0.1, 0.2, 0.4, 0.3, 0.9, 1.0])  # per plan step; 0.3 after 0.4: not monotone
+    scale = (norms / math.sqrt(2)).reshape(1, H, 1).expand(H, H, O).clone()
+    td = TensorDict({K.PLAN_ACTION: torch.zeros(H, H, A), key: scale, K.PLAN_STEP: torch.arange(H).reshape(H, 1) - 1,
+                     K.OBSERVATION: torch.full((H, O), float("nan"))}, [H])
+    out = Spread(0.35, uncertainty=uncertainty)(td)
+    # candidate index 1..H-1 (row 0 has no plan: step -1): replan at the first index whose spread exceeds 0.35
+    assert out[K.GATE_REPLAN].squeeze(-1).tolist() == [True, False, True, False, True, True]
+    torch.testing.assert_close(out[K.GATE_SCORE].squeeze(-1)[1:], norms[1:], rtol=1e-5, atol=1e-6)
+    assert torch.isnan(out[K.GATE_SCORE][0]).all()
+    with pytest.raises(ValueError, match="uncertainty must be one of"):
+        Spread(0.35, uncertainty="mixture")
+    assert make_gate("spread:tau=0.35,uncertainty=epistemic").used_key_names[-1] == "obs_epistemic"
 
 
 def test_cb_bound_hit_exactly():

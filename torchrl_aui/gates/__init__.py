@@ -12,6 +12,7 @@ from .fut import FUT
 from .n_skip import NSkip
 from .projection import KLProjectionGate, ProjectionGate, gaussian_kl
 from .return_gap import ReturnGap
+from .spread import Spread
 from .registry import GATES, gate_label, make_gate, parse_gate_spec, register_gate
 
 __all__ = [
@@ -24,6 +25,7 @@ __all__ = [
     "FUT",
     "BICHO",
     "ReturnGap",
+    "Spread",
     "ProjectionGate",
     "KLProjectionGate",
     "gaussian_kl",

@@ -34,6 +34,7 @@ DEFAULT_GATE_KEYS: dict[str, NestedKey] = {
     "plan_step": K.PLAN_STEP,
     "obs_loc": K.PLAN_OBS_LOC,
     "obs_scale": K.PLAN_OBS_SCALE,
+    "obs_epistemic": K.PLAN_OBS_EPISTEMIC,
     "obs_model_scale": K.PLAN_OBS_MODEL_SCALE,
     "reward_loc": K.PLAN_REWARD_LOC,
     "reward_scale": K.PLAN_REWARD_SCALE,
@@ -42,7 +43,7 @@ DEFAULT_GATE_KEYS: dict[str, NestedKey] = {
 }
 """Names a gate's keys go by in :meth:`ReplanGate.set_keys`, with their defaults."""
 
-_PER_STEP = ("plan_action", "obs_loc", "obs_scale", "obs_model_scale", "reward_loc", "reward_scale")
+_PER_STEP = ("plan_action", "obs_loc", "obs_scale", "obs_epistemic", "obs_model_scale", "reward_loc", "reward_scale")
 
 
 @dataclass

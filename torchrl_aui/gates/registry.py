@@ -18,13 +18,14 @@ from .fsa import FSA
 from .fut import FUT
 from .n_skip import NSkip
 from .return_gap import ReturnGap
+from .spread import Spread
 
 __all__ = ["GATES", "register_gate", "make_gate", "parse_gate_spec", "parse_value", "gate_label", "describe_gate"]
 
 _NUMERIC = {"int": "an integer", "float": "a number"}
 
 GATES: dict[str, type[ReplanGate]] = {"nskip": NSkip, "fsa": FSA, "cb": CB, "fut": FUT, "bicho": BICHO,
-                                    "gap": ReturnGap}
+                                    "gap": ReturnGap, "spread": Spread}
 
 
 def register_gate(name: str, cls: type[ReplanGate]) -> type[ReplanGate]:
