@@ -269,14 +269,16 @@ def _draw_rewards(ax, families: dict, colors: dict, by_spec: dict, nskip_specs: 
     if pn:
         ax.plot([p[0] * 100 for p in pn], [p[1] for p in pn], ":", color="gray", marker="s", ms=3,
                 label="N-Skip (paper)")
+    drawn = []
     for prefix, fam in _paper_families(families).items():
         pts = sorted((v[3] * 100, v[0]) for k, v in paper.items()
                      if k.startswith(prefix) and _is_number(k[len(prefix):]))
         if pts:
             ax.plot(*zip(*pts), ":P", ms=6, lw=1, color=colors[fam], mfc="none",
                     label=f"{prefix.rstrip('β')} (paper)")
+            drawn.append(prefix)
     for key in ("FUT01β4", "BICHO20β64"):
-        if key in paper:
+        if key in paper and key.startswith(tuple(drawn)):
             ax.annotate(f"{key} (paper)", (paper[key][3] * 100, paper[key][0]), fontsize=7,
                         xytext=(4, -10), textcoords="offset points")
     _rate_axis(ax)

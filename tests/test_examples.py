@@ -210,6 +210,9 @@ def test_gates_vs_nskip_draws_the_papers_rows_of_each_family_we_ran():
     bicho = sorted((v[3] * 100, v[0]) for k, v in PAPER["pets_pusher"].items() if k.startswith("BICHO10β"))
     assert list(zip(x, y)) == bicho and len(bicho) == 5
     assert len(lines["FSA (paper)"].get_xdata()) == 2  # FSA0.50 and FSA0.90; no CB rows
+    ax.clear()
+    bench._draw_rewards(ax, {"fut:lookahead=1": []}, {"fut:lookahead=1": "C0"}, {}, [], PAPER["pets_cartpole"])
+    assert [t.get_text() for t in ax.texts] == ["FUT01β4 (paper)"]  # BICHO20β64's only beside its family
     plt.close(fig)
 
     plt.close(fig)
