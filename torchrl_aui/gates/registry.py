@@ -2,9 +2,10 @@
 
 A gate spec is ``name`` or ``name:param=value,param=value``, e.g.
 ``nskip:n=3``, ``fsa:c=0.5``, ``cb:c=0.5``, ``fut:beta=4,lookahead=1``,
-``bicho:beta=64,lookahead=10``, ``gap:beta=0.5,lookahead=25``. ``baseline`` is
-PETS (``nskip:n=0``). Values are read as integers, then floats, then text
-(``true``/``false`` are booleans, ``none`` is ``None``); :func:`make_gate` checks them against the gate's
+``bicho:beta=64,lookahead=10``, ``gap:beta=0.5,lookahead=25``,
+``spread:tau=0.1``. ``baseline`` is PETS (``nskip:n=0``). Values are read
+as integers, then floats, then text (``true``/``false`` are booleans,
+``none`` is ``None``); :func:`make_gate` checks them against the gate's
 constructor and names the gate, the parameter and the value it refuses.
 """
 from __future__ import annotations
