@@ -184,6 +184,8 @@ def test_gates_vs_nskip_difference_panel_draws_each_comparable_row_with_its_inte
     segments = bars.lines[2][0].get_segments()
     assert [(seg[0][1], seg[1][1]) for seg in segments] == [(-20.0, 1.0), (1.0, 4.0)]
     assert ax.get_yscale() == "symlog"
+    plt.close(fig)
+
 
 def test_gates_vs_nskip_draws_the_papers_rows_of_each_family_we_ran():
     import matplotlib
@@ -213,8 +215,6 @@ def test_gates_vs_nskip_draws_the_papers_rows_of_each_family_we_ran():
     ax.clear()
     bench._draw_rewards(ax, {"fut:lookahead=1": []}, {"fut:lookahead=1": "C0"}, {}, [], PAPER["pets_cartpole"])
     assert [t.get_text() for t in ax.texts] == ["FUT01β4 (paper)"]  # BICHO20β64's only beside its family
-    plt.close(fig)
-
     plt.close(fig)
 
 

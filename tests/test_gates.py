@@ -147,7 +147,8 @@ class TestContract:
         renames = {
             "observation": "obs", "is_init": "reset", "plan_action": ("p", "a"),
             "plan_step": ("p", "i"), "obs_loc": ("p", "mu"), "obs_scale": ("p", "sd"),
-            "obs_epistemic": ("p", "esd"), "obs_model_scale": ("p", "msd"), "reward_loc": ("p", "rmu"), "reward_scale": ("p", "rsd"),
+            "obs_epistemic": ("p", "esd"), "obs_model_scale": ("p", "msd"), "reward_loc": ("p", "rmu"),
+            "reward_scale": ("p", "rsd"),
             "replan": ("g", "r"), "score": ("g", "s"),
         }
         td = make_td((3,), steps=[0, 1, 2])

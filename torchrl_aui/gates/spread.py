@@ -11,14 +11,15 @@ UNCERTAINTIES = {"total": "obs_scale", "epistemic": "obs_epistemic", "model": "o
 class Spread(ReplanGate):
     """Trusts the plan while the particles' spread at the next step is at most ``tau``.
 
-    The score is ``||plan.obs.scale[step]||``, the Euclidean norm of the
-    particles' std of the state that the *next* action (``plan.action[step]``)
-    was imagined to lead to. It reads nothing that happened after the plan
-    was made, so each plan's length is fixed when it is planned: long where
-    the imagined particles agree, short where they fan out. This gate is not
-    in the paper. It was designed here from the Cartpole failures of FSA at
-    10 % replanning (swing-up plans kept too long, see ``docs/results.md``),
-    on the guess that the ensemble disagrees most where a kept plan fails.
+    The score is the Euclidean norm of the imagined std (``uncertainty``) of
+    the state that the *next* action, ``plan.action[step]``, was imagined to
+    lead to: by default ``||plan.obs.scale[step]||``. It reads nothing that
+    happened after the plan was made, so each plan's length is fixed when it
+    is planned: long where the imagined particles agree, short where they
+    fan out. This gate is not in the paper. It was designed here from FSA's
+    Cartpole failures at low replanning rates (swing-up plans kept too long,
+    see ``docs/results.md``), on the guess that the particles fan out most
+    where a kept plan fails.
 
     Args:
         tau: the largest spread trusted, in state units, ``>= 0``.
