@@ -11,7 +11,7 @@ from torchrl_aui import keys as K
 from torchrl_aui.experiments.options import check_planner, parse_planner
 from torchrl_aui.factory import make_model, make_planner
 from torchrl_aui.gated import GatedPlanner
-from torchrl_aui.gates import BICHO, CB, FSA, FUT, GATES, NSkip, ReturnGap
+from torchrl_aui.gates import BICHO, CB, FSA, FUT, GATES, NSkip, ReturnGap, Spread
 from torchrl_aui.models import ProbabilisticEnsemble
 from torchrl_aui.planners import PLAN_ELITES, CEMPlanner, EnsembleModelEnv, ICEMPlanner, colored_noise
 from torchrl_aui.tasks import Preset, get_task, make_env
@@ -169,6 +169,7 @@ def _gate(name: str):
         "fut": lambda: FUT(4.0, 2),
         "bicho": lambda: BICHO(8.0, 3),
         "gap": lambda: ReturnGap(0.5, 3),
+        "spread": lambda: Spread(0.1),
     }[name]()
 
 
@@ -190,7 +191,7 @@ def test_icem_runs_under_every_registered_gate(name):
 
 
 def test_every_registered_gate_is_tested():
-    assert set(GATES) == {"nskip", "fsa", "cb", "fut", "bicho", "gap"}
+    assert set(GATES) == {"nskip", "fsa", "cb", "fut", "bicho", "gap", "spread"}
 
 
 # ---------------------------------------------------------- presets, options
