@@ -226,12 +226,8 @@ def _rate_axis(ax) -> None:
     ax.grid(alpha=0.3)
 
 
-def _is_number(text: str) -> bool:
-    try:
-        float(text)
-    except ValueError:
-        return False
-    return True
+#: the threshold part of a paper row name after its family prefix (``4`` in ``FUT01β4``, ``0.50`` in ``FSA0.50``)
+_PAPER_LEVEL = re.compile(r"\d+(?:\.\d+)?")
 
 
 def _paper_families(families: dict) -> dict[str, str]:
@@ -272,7 +268,7 @@ def _draw_rewards(ax, families: dict, colors: dict, by_spec: dict, nskip_specs: 
     drawn = []
     for prefix, fam in _paper_families(families).items():
         pts = sorted((v[3] * 100, v[0]) for k, v in paper.items()
-                     if k.startswith(prefix) and _is_number(k[len(prefix):]))
+                     if k.startswith(prefix) and _PAPER_LEVEL.fullmatch(k[len(prefix):]))
         if pts:
             ax.plot(*zip(*pts), ":P", ms=6, lw=1, color=colors[fam], mfc="none",
                     label=f"{prefix.rstrip('β')} (paper)")

@@ -281,9 +281,13 @@ class ReplanGate(TensorDictModuleBase):
         self.counters = {"rows": 0, "evaluated": 0, "model_rows": 0, "flops": 0, "time": 0.0}
 
     # -------------------------------------------------------------- helpers
+    def planned(self, td: TensorDictBase, name: str, index: torch.Tensor) -> torch.Tensor:
+        """The per-step plan entry ``name`` ``[N, H, D]`` at plan index ``index`` ``[N]``: ``[N, D]``."""
+        return gather_steps(td.get(self._keys[name]), index.unsqueeze(-1)).squeeze(-2)
+
     def executed(self, td: TensorDictBase, name: str, step: torch.Tensor) -> torch.Tensor:
-        """The per-step plan entry ``name`` ``[N, H, D]`` at the step just executed (``step - 1``): ``[N, D]``."""
-        return gather_steps(td.get(self._keys[name]), (step - 1).unsqueeze(-1)).squeeze(-2)
+        """The per-step plan entry ``name`` at the step just executed (``step - 1``): ``[N, D]``."""
+        return self.planned(td, name, step - 1)
 
     # ------------------------------------------------------------- decision
     @torch.no_grad()
@@ -422,10 +426,10 @@ def gather_steps(x: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
     return x.gather(1, index.unsqueeze(-1).expand(*index.shape, x.shape[-1]))
 
 
-def level_label(name: str, params: dict, level: str = "c") -> str:
-    """``NAME`` and the ``level`` parameter with two decimals, then any other parameter: ``FSA0.50,rule=gaussian``."""
+def level_label(name: str, params: dict, level: str = "c", fmt: str = ".2f") -> str:
+    """``NAME`` and the ``level`` parameter (format ``fmt``), then any other parameter: ``FSA0.50,rule=gaussian``."""
     extra = "".join(f",{k}={v}" for k, v in params.items() if k != level)
-    return f"{name.upper()}{float(params.get(level, 0)):.2f}{extra}"
+    return f"{name.upper()}{float(params.get(level, 0)):{fmt}}{extra}"
 
 
 def check_optional_count(name: str, value, owner: str) -> int | None:

@@ -1,7 +1,7 @@
 """Spread: trust the plan while its own imagined future stays certain."""
 from __future__ import annotations
 
-from .base import ReplanGate, check_nonnegative, gather_steps
+from .base import ReplanGate, check_nonnegative, level_label
 
 __all__ = ["Spread"]
 
@@ -49,8 +49,7 @@ class Spread(ReplanGate):
 
     @classmethod
     def label(cls, name, params):
-        extra = "".join(f",{k}={v}" for k, v in params.items() if k != "tau")
-        return f"SPREAD{float(params.get('tau', 0)):g}{extra}"
+        return level_label(name, params, "tau", "g")
 
     def __init__(self, tau: float, uncertainty: str = "total"):
         super().__init__()
@@ -61,6 +60,5 @@ class Spread(ReplanGate):
         self.required = (UNCERTAINTIES[uncertainty],)
 
     def trust(self, td, step):
-        scale = gather_steps(td.get(self.keys[self.required[0]]), step.unsqueeze(-1)).squeeze(-2)
-        score = scale.norm(dim=-1)
+        score = self.planned(td, self.required[0], step).norm(dim=-1)
         return score <= self.tau, score
