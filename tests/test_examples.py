@@ -82,6 +82,24 @@ def test_fut_kl_terms_covers_every_plan_age(checkpoint, capsys):
         assert abs(v + m - k) <= 0.011
 
 
+def test_spread_scale_reads_the_fresh_plans_spread_of_each_checkpoint(checkpoint, capsys):
+    from torchrl_aui.training import load_pretrained
+
+    bench = load_script("benchmarks", "spread_scale")
+    bench.main(["--checkpoints", checkpoint, checkpoint, "--seeds", "0", "1", "--steps", "6",
+                "--taus", "0", "1e9"])
+    rows = [line.split("|")[1:-1] for line in capsys.readouterr().out.splitlines()[2:]]
+    assert len(rows) == 2 and rows[0] == rows[1]  # seeded: the same checkpoint reads the same
+    path, n, median, q10, q90, fail_0, fail_big = (c.strip() for c in rows[0])
+    assert path == checkpoint and int(n) == load_pretrained(checkpoint)[3].shape[0]
+    assert 0 < float(q10) <= float(median) <= float(q90)
+    assert (fail_0, fail_big) == ("100%", "0%")
+    n, scores = bench.fresh_plan_spread(checkpoint, [0, 1], 6)
+    assert scores.shape == (10,) and scores.isfinite().all()  # 5 scored steps per episode
+    with pytest.raises(SystemExit):
+        bench.main(["--checkpoints", checkpoint, "--steps", "1"])
+
+
 def _load_benchmark(name):
     return load_script("benchmarks", name)
 
