@@ -261,7 +261,8 @@ def test_nonfinite_candidates_are_worst_and_counted(linear_dynamics, source):
         model = linear_dynamics(2, **{kwarg: threshold})
         reward_fn = _increasing_reward
     planner = _planner(model, reward_fn, population=64, elites=8, iterations=6)
-    td = planner(TensorDict({"observation": torch.zeros(3, 2)}, [3]))
+    with pytest.warns(RuntimeWarning, match="NaN or inf return"):
+        td = planner(TensorDict({"observation": torch.zeros(3, 2)}, [3]))
     assert planner.counters["nonfinite"] > 0
     plan = td["plan", "action"]
     assert (plan[..., 0] <= threshold).all()
