@@ -10,12 +10,14 @@ Spread's online result is the schedule alone. Import it to register
     PYTHONPATH=benchmarks torchrl-aui exp2 --import warmup_gate --task pets_reacher --preset large \\
         --episodes 30 --seeds 0 1 2 --gates warmup:n=24,transitions=1350 --out runs/exp2_reacher_warmup --workers 3
 
+(docs/results.md, "Reacher: 3 seeds", has its result beside Spread's.)
+
 ``transitions=1350`` is the random episode and 8 planner episodes of 150
 steps. The count comes from the data the trainer passes to
 ``on_model_update`` (the last ``refit_window`` transitions, 2000 by
 default), so ``transitions`` must not exceed ``refit_window``. The count is
-not in the checkpoint: a resumed run replans every step until the next
-model fit.
+not saved in the checkpoint, so a run resumed after the switch may replan
+every step for one episode.
 """
 from __future__ import annotations
 
