@@ -1,7 +1,8 @@
 """Does a fixed Spread threshold transfer across training? A fresh plan's spread, per checkpoint.
 
-    python benchmarks/spread_scale.py --checkpoints runs/calib_ckpt/reacher_ep10.pt \\
-        runs/exp2_reacher/FUT01β15.53/seed0/checkpoint.pt --taus 0.213 --set planner=cem
+    python benchmarks/spread_scale.py --checkpoints runs/reacher_icem10/seed0/checkpoint.pt \\
+        runs/exp2_reacher/SPREAD0.213/seed0/checkpoint.pt --taus 0.213 \\
+        --set planner=cem population=200 elites=20 iterations=5
 
 Spread (``torchrl_aui.gates.Spread``) keeps a plan while the plan's particle
 std at the next step is at most ``tau``. Its score is the model's own
