@@ -44,7 +44,7 @@ from torchrl_aui import cli
 from torchrl_aui.experiments import PLANNER_FIELDS, parse_overrides
 
 PREFIXES = ("torchrl-aui ", "python -m torchrl_aui ", "python examples/", "python benchmarks/")
-PLACEHOLDER = re.compile(r"\.\.\.|…|<[^<>]+>|(?<![$\w-])[A-Z][A-Z0-9_]+(?![\w-])")
+PLACEHOLDER = re.compile(r"\.\.\.|…|<[^<>]+>|(?<![$\w/-])[A-Z][A-Z0-9_]+(?![\w-])")
 ASSIGNMENT = re.compile(r"^([A-Za-z_][A-Za-z0-9_]*)=(.*)$")
 FENCE = re.compile(r"^\s*(```|~~~)")
 INLINE = re.compile(r"(?<!`)`([^`]+)`(?!`)")
@@ -263,6 +263,8 @@ def test_extract_joins_continuations_expands_variables_and_skips_placeholders():
         check(c)
     with pytest.raises(AssertionError, match=r"x.md:13: .*\$CKPT is not set earlier"):
         check(commands[7])
+    run_folder = extract("`torchrl-aui exp1 --checkpoint runs/x/SPREAD0.213/seed0/checkpoint.pt`", "y.md")[0]
+    assert skip_reason(run_folder) is None  # an upper-case run folder in a path is not a placeholder
 
 
 @pytest.mark.parametrize("text, message", [
