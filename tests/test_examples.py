@@ -104,7 +104,7 @@ def test_warmup_gate_replans_every_step_until_the_model_has_seen_enough(monkeypa
     import torch
     from tensordict import TensorDict
 
-    from torchrl_aui.gates import GATES, make_gate
+    from torchrl_aui.gates import GATES, gate_label, make_gate
 
     monkeypatch.setitem(GATES, "warmup", GATES.get("warmup"))  # the import registers it; undone after the test
     load_script("benchmarks", "warmup_gate")
@@ -116,8 +116,7 @@ def test_warmup_gate_replans_every_step_until_the_model_has_seen_enough(monkeypa
     assert replans() == [True] * 4
     gate.on_model_update(None, TensorDict({}, [300]))
     assert replans() == [False, False, True, True]  # NSkip(2) from here on
-    assert gate.refits_on_model_update and make_gate("warmup:n=24,transitions=1350").label("warmup", {
-        "n": 24, "transitions": 1350}) == "WARMUP1350-NSKIP24"
+    assert gate.refits_on_model_update and gate_label("warmup:n=24,transitions=1350") == "WARMUP1350-NSKIP24"
 
 
 def _load_benchmark(name):
