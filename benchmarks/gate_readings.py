@@ -38,36 +38,11 @@ from torchrl_aui import keys as K
 from torchrl_aui.experiments import PLANNER_FIELDS, check_planner, parse_overrides
 from torchrl_aui.factory import make_planner
 from torchrl_aui.gated import GatedPlanner
-from torchrl_aui.gates import GATES, ReplanGate, make_gate, parse_gate_spec
+from torchrl_aui.gates import GATES, Probe, ReplanGate, make_gate, parse_gate_spec
 from torchrl_aui.tasks import make_env
 from torchrl_aui.training import load_pretrained
 
 TARGETS = (0.4, 0.3, 0.2, 0.15, 0.1)
-
-
-class Probed(ReplanGate):
-    """Decides as ``control`` does; every probe gate scores the same rows (recorded, not acted on)."""
-
-    def __init__(self, control: ReplanGate, probes: dict[str, ReplanGate]):
-        super().__init__()
-        self.control = control
-        self.probes = probes
-        self.required = tuple(dict.fromkeys([*control.required, *(n for g in probes.values() for n in g.required)]))
-        self.needs_planner = True
-        self.log: list[tuple[int, dict[str, float]]] = []  # (age, {reading: score}) per judged row
-
-    def bind(self, planner):
-        for g in [self.control, *self.probes.values()]:
-            if g.needs_planner:
-                g.bind(planner)
-        return self
-
-    def trust(self, td, step):
-        ok, _ = self.control.trust(td, step)
-        scores = {name: g.trust(td, step)[1].tolist() for name, g in self.probes.items()}
-        for row, age in enumerate(step.tolist()):
-            self.log.append((age, {name: s[row] for name, s in scores.items()}))
-        return ok, step.float()
 
 
 def plans_from_log(log: list[tuple[int, dict]]) -> list[list[dict]]:
@@ -148,7 +123,7 @@ def main(argv=None):
     preset = preset.replace(**planner_cfg)
     control = make_gate(args.control)
     cap = min(getattr(control, "n", preset.plan_horizon - 1), preset.plan_horizon - 1) + 1
-    gate = Probed(control, {r: _probe(r) for r in readings})
+    gate = Probe(control, {r: _probe(r) for r in readings})
     policy = GatedPlanner(make_planner(task, model, preset), gate)
     rewards = []
     for seed in args.seeds:

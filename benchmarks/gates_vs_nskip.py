@@ -234,8 +234,8 @@ def _paper_families(families: dict) -> dict[str, str]:
     """The paper's row-name prefix of each family (``FSA``, ``FUT01β``, ``BICHO20β``), first family first."""
     prefixes = {}
     for fam in families:
-        match = re.match(r"[A-Z]+(?:\d+β)?", gate_label(fam.removesuffix(" (fixed)")))
-        prefixes.setdefault(match.group(0), fam)
+        match = re.match(r"[A-Z]+(\d+)?", gate_label(fam.removesuffix(" (fixed)")))
+        prefixes.setdefault(match.group(0) + ("β" if match.group(1) else ""), fam)
     return prefixes
 
 

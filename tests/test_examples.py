@@ -100,25 +100,6 @@ def test_spread_scale_reads_the_fresh_plans_spread_of_each_checkpoint(checkpoint
         bench.main(["--checkpoints", checkpoint, "--steps", "1"])
 
 
-def test_warmup_gate_replans_every_step_until_the_model_has_seen_enough(monkeypatch):
-    import torch
-    from tensordict import TensorDict
-
-    from torchrl_aui.gates import GATES, gate_label, make_gate
-
-    monkeypatch.setitem(GATES, "warmup", GATES.get("warmup"))  # the import registers it; undone after the test
-    load_script("benchmarks", "warmup_gate")
-    gate = make_gate("warmup:n=2,transitions=300")
-    td = TensorDict({("plan", "action"): torch.zeros(4, 10, 1), ("plan", "step"): torch.tensor([[0], [1], [2], [3]])}, [4])
-    replans = lambda: gate(td.clone())["gate", "replan"].squeeze(-1).tolist()  # noqa: E731
-    assert replans() == [True] * 4
-    gate.on_model_update(None, TensorDict({}, [150]))
-    assert replans() == [True] * 4
-    gate.on_model_update(None, TensorDict({}, [300]))
-    assert replans() == [False, False, True, True]  # NSkip(2) from here on
-    assert gate.refits_on_model_update and gate_label("warmup:n=24,transitions=1350") == "WARMUP1350-NSKIP24"
-
-
 def _load_benchmark(name):
     return load_script("benchmarks", name)
 

@@ -298,7 +298,8 @@ def test_preset_refuses_bad_fields(field, value, match):
     ("fut:beta=1,lookahead=1,scale=x", ValueError,
      r"^gate spec 'fut:beta=1,lookahead=1,scale=x': FUT: scale must be one of \('model', 'mixture'\)"),
     ("fut:beta=1,lookahead=1,bogus=2", TypeError,
-     r"^gate spec 'fut:beta=1,lookahead=1,bogus=2': gate 'fut' takes \[.*\] and max_age, got unknown \['bogus'\]"),
+     r"^gate spec 'fut:beta=1,lookahead=1,bogus=2': gate 'fut' takes \[.*\] and, as every gate, "
+     r"\['max_age', .*\], got unknown \['bogus'\]"),
     ("fut:lookahead=1", TypeError, r"gate 'fut' needs \['beta'\]; it takes beta \(float\), lookahead \(int\)"),
     ("fut:beta=1,beta=2,lookahead=1", ValueError, "parameter 'beta' is given twice"),
     ("cb:=3", ValueError, "expected param=value"),

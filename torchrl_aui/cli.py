@@ -25,6 +25,7 @@ import torch
 
 from .experiments import (DEFAULT_GATES, PLANNER_FIELDS, PRESET_FIELDS, SweepRunner, calibrate_gates, exp2_report,
                           parse_overrides, run_exp1, run_exp2)
+from .experiments.exp1 import BURN_IN
 from .gates import gate_label
 from .tasks import get_task, list_tasks
 
@@ -87,6 +88,8 @@ def exp1_arguments(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
                    help="seeds (among --seeds) whose episodes are recorded as videos, replans marked, in "
                    "<out>/videos/<label>_seed<k>.mp4 (.gif without the video extra); default: none")
     p.add_argument("--device", default="cpu", help="where the episodes run, e.g. cuda (default cpu)")
+    p.add_argument("--burn-in", type=int, default=BURN_IN, metavar="EPISODES",
+                   help=f"unscored episodes a budgeted gate runs before each scored one (default {BURN_IN})")
     SweepRunner.add_arguments(p)
     return p
 
@@ -156,7 +159,7 @@ def _train(args) -> None:
 def _exp1(args) -> None:
     result = run_exp1(args.checkpoint, args.gates, args.seeds, out=args.out,
                       planner=parse_overrides(args.sets, PLANNER_FIELDS), runner=SweepRunner.from_args(args),
-                      video_seeds=args.video, device=args.device)
+                      video_seeds=args.video, device=args.device, burn_in=args.burn_in)
     print(next(path for path in result.paths if path.name == "table.md").read_text(), end="")
     for path in result.videos:
         print(f"video: {path}")

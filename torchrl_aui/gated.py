@@ -178,6 +178,7 @@ class GatedPlanner(TensorDictModuleBase):
         """
         specs = dict(self.planner.make_tensordict_primer().primers.items(True, True))
         specs.update(self.gate.primer_specs())
+        specs.update(self.gate.episode_specs())
         step_key = self.planner.keys["plan_step"]
         defaults = {key: 0.0 for key in specs}
         defaults[step_key] = self.planner.horizon - 1

@@ -24,6 +24,8 @@ key                                       shape           meaning
 ``("gate", "replan")``                    ``[*B, 1]``     this step called the planner
 ``("gate", "score")``                     ``[*B, 1]``     the gate's statistic (NaN when not computed)
 ``("gate", "steps_since_replan")``        ``[*B, 1]``     actions of the previous plan executed before now
+``("gate", "episode", "steps")``          ``[*B, 1]``     steps of this episode before now (a budget's)
+``("gate", "episode", "replans")``        ``[*B, 1]``     replans of this episode before now (a budget's)
 ========================================  ==============  ===========================================
 
 Entry ``k`` of a plan describes the transition caused by ``plan.action[k]``:
@@ -47,3 +49,5 @@ PLAN_STEP = ("plan", "step")
 GATE_REPLAN = ("gate", "replan")
 GATE_SCORE = ("gate", "score")
 GATE_STEPS = ("gate", "steps_since_replan")
+GATE_EPISODE_STEPS = ("gate", "episode", "steps")
+GATE_EPISODE_REPLANS = ("gate", "episode", "replans")

@@ -21,7 +21,11 @@ An episode of seed ``k`` runs on env seed ``10000 + k`` with torch seeded by
 gate lifecycle: ``gate.on_model_update(model, data)``, where ``data`` is the
 checkpoint's replay buffer without its first episode (random actions, not
 what the planner sees); FSA takes its step-0 error sample from it, the other
-gates of the paper ignore it (:func:`pretrained_gate`).
+gates of the paper ignore it (:func:`pretrained_gate`). A gate that learns
+from the episodes it runs (a :class:`~torchrl_aui.gates.Budget`) first acts
+for ``burn_in`` unscored episodes on env seeds ``20000 + i`` (the same for
+every seed, run once per process), so that the scored episode starts from a
+controller that has seen the model act.
 
 Resuming: finished episodes are appended to ``episodes.jsonl`` under their
 ``(spec, seed)`` key, so rerunning the same call runs only the missing ones,
@@ -43,7 +47,9 @@ Example (``planner`` overrides the checkpoint preset's planner sizes)::
 """
 from __future__ import annotations
 
+import copy
 import csv
+import json
 import math
 import os
 import time
@@ -61,6 +67,7 @@ from ..analysis import EXP1_COLUMNS, exp1_row, prediction_errors, skip_runs
 from ..factory import make_planner
 from ..gated import GatedPlanner
 from ..gates import GATES, gate_label, parse_gate_spec
+from ..io import read_jsonl
 from ..tasks import make_env
 from ..video import FrameCapture, video_name, video_paths, write_clip
 from .options import check_gate_specs, check_log_planner, check_planner, check_seeds, device_field
@@ -81,6 +88,9 @@ TABLE_COLUMNS = ("Method", "seeds", *EXP1_COLUMNS, *PAPER_COLUMNS)
 """The columns of ``table.csv`` and ``table.md``."""
 
 ENV_SEED_OFFSET = 10_000
+BURN_IN_SEED_OFFSET = 20_000
+BURN_IN = 2
+"""Unscored episodes a gate that learns online runs before each scored one (:func:`run_episode`)."""
 
 
 def run_episode(job: Mapping[str, Any]) -> dict:
@@ -100,6 +110,8 @@ def run_episode(job: Mapping[str, Any]) -> dict:
             "front"}``, for the view only. ``"device"``: where the model,
             planner, gate and env tensors live (default ``"cpu"``). None of
             these is part of the job's key (:data:`EPISODE_KEY`).
+            ``"burn_in"``: the unscored episodes a gate that learns online
+            runs first (default :data:`BURN_IN`; ignored for other gates).
 
     Returns:
         The episode's record: ``spec``, ``label``, ``seed``, ``planner``,
@@ -108,7 +120,9 @@ def run_episode(job: Mapping[str, Any]) -> dict:
         model rows, ``replanned`` (``"0"``/``"1"`` per step), ``score`` (the
         gate's, ``None`` where it was not consulted), ``rewards`` (per step),
         and the prediction error by plan step (``err_sum``, ``err_cnt``,
-        ``err_min``); with a ``"video"``, ``video``: the files written.
+        ``err_min``), ``burn_in`` (the episodes run before; 0 for a gate
+        that does not learn online); with a ``"video"``, ``video``: the files
+        written.
 
     Raises:
         KeyError: the job lacks ``checkpoint``, ``spec`` or ``seed``.
@@ -123,6 +137,10 @@ def run_episode(job: Mapping[str, Any]) -> dict:
     preset = loaded.preset.replace(**planner_cfg)
     planner = make_planner(loaded.task, loaded.model, preset)
     policy = GatedPlanner(planner, pretrained_gate(job["spec"], job["checkpoint"], device))
+    burn_in = check_burn_in(job.get("burn_in", BURN_IN)) if policy.gate.learns_online else 0
+    if burn_in:
+        _burn_in(policy, loaded, preset, (job["checkpoint"], job["spec"], json.dumps(planner_cfg, sort_keys=True),
+                                          str(device)), burn_in, device)
     video = job.get("video")
     view = {"render_mode": "rgb_array", **job.get("video_env", {})} if video else {}
     env = policy.prepare_env(make_env(loaded.task, device=device, **view))
@@ -134,11 +152,45 @@ def run_episode(job: Mapping[str, Any]) -> dict:
     start = time.perf_counter()
     td = env.rollout(preset.task_horizon, policy=policy, break_when_any_done=True)
     wall = time.perf_counter() - start
-    head = {"spec": job["spec"], "label": gate_label(job["spec"]), "seed": job["seed"], "planner": planner_cfg}
+    head = {"spec": job["spec"], "label": gate_label(job["spec"]), "seed": job["seed"], "planner": planner_cfg,
+            "burn_in": burn_in}
     record = {**head, **_episode_fields(td, policy, preset.plan_horizon, wall)}
     if capture is not None:
         record["video"] = [str(path) for path in write_clip(capture.take(), video)]
     return record
+
+
+_BURNED: dict[tuple, dict] = {}
+
+
+def _burn_in(policy: GatedPlanner, loaded, preset, key: tuple, episodes: int, device) -> None:
+    """Runs ``episodes`` unscored episodes of ``policy`` (env and torch seeds ``20000 + i``); the gate keeps what it learnt.
+
+    The gate's state afterwards is kept per process under ``key`` (with the
+    checkpoint's modification time), so the next seed of the same spec
+    loads it instead of running the episodes again.
+    """
+    path = key[0]
+    key = (*key, os.stat(path).st_mtime_ns if os.path.exists(path) else None, episodes)
+    if key not in _BURNED:
+        env = policy.prepare_env(make_env(loaded.task, device=device))
+        for i in range(episodes):
+            env.set_seed(BURN_IN_SEED_OFFSET + i)
+            torch.manual_seed(BURN_IN_SEED_OFFSET + i)
+            env.rollout(preset.task_horizon, policy=policy, break_when_any_done=True)
+        _BURNED.clear()
+        _BURNED[key] = copy.deepcopy(policy.gate.state_dict())
+    else:
+        policy.gate.load_state_dict(copy.deepcopy(_BURNED[key]))
+    policy.reset_counters()
+    policy.gate.reset_counters()
+
+
+def check_burn_in(value) -> int:
+    """``value``, or a ValueError unless it is a whole number >= 0."""
+    if isinstance(value, bool) or not isinstance(value, int) or value < 0:
+        raise ValueError(f"burn_in must be an integer >= 0 (episodes), got {value!r}")
+    return value
 
 
 def _episode_fields(td: TensorDictBase, policy: GatedPlanner, horizon: int, wall: float) -> dict:
@@ -163,17 +215,19 @@ def _episode_fields(td: TensorDictBase, policy: GatedPlanner, horizon: int, wall
 
 
 def episode_jobs(checkpoint: str | os.PathLike, gates: Sequence[str], seeds: Iterable[int],
-                 planner: Mapping[str, Any] | None = None, device="cpu") -> list[dict]:
+                 planner: Mapping[str, Any] | None = None, device="cpu", burn_in: int = BURN_IN) -> list[dict]:
     """The jobs of a sweep: one per (spec, seed), specs outer, with the checkpoint's absolute path.
 
-    A ``device`` other than ``"cpu"`` is the jobs' ``"device"`` field.
+    A ``device`` other than ``"cpu"`` is the jobs' ``"device"`` field, a
+    ``burn_in`` other than :data:`BURN_IN` their ``"burn_in"``.
 
     Examples:
         >>> [(j["spec"], j["seed"]) for j in episode_jobs("m.pt", ["baseline", "nskip:n=3"], [0, 1])]
         [('baseline', 0), ('baseline', 1), ('nskip:n=3', 0), ('nskip:n=3', 1)]
     """
     path, planner, seeds = os.path.abspath(checkpoint), check_planner(planner), list(seeds)
-    return [{"checkpoint": path, "spec": spec, "seed": seed, "planner": planner, **device_field(device)}
+    extra = {} if check_burn_in(burn_in) == BURN_IN else {"burn_in": burn_in}
+    return [{"checkpoint": path, "spec": spec, "seed": seed, "planner": planner, **device_field(device), **extra}
             for spec in gates for seed in seeds]
 
 
@@ -182,11 +236,21 @@ def _report(job: dict, record: dict) -> None:
                f"{record['replans']} replans")
 
 
-def _run_jobs(jobs: list[dict], log: Path, planner: dict, runner: SweepRunner) -> list[dict]:
+def _run_jobs(jobs: list[dict], log: Path, planner: dict, runner: SweepRunner, burn_in: int = BURN_IN) -> list[dict]:
     """The jobs' records in job order: those of the log, and the missing ones run by ``runner``."""
     check_log_planner(log, planner)
+    _check_log_burn_in(log, burn_in)
     return runner.run(run_episode, jobs, log, key=EPISODE_KEY, desc="exp1 episodes",
                       on_result=_report if runner.progress else None)
+
+
+def _check_log_burn_in(log: Path, burn_in: int) -> None:
+    """Refuses a log whose episodes of gates that learn online had another burn-in."""
+    other = {r["burn_in"] for r in read_jsonl(log, what="sweep log")
+             if isinstance(r, dict) and r.get("burn_in") not in (None, 0, burn_in)}
+    if other:
+        raise ValueError(f"{log} holds episodes burnt in for {sorted(other)} episodes, not {burn_in}; "
+                         f"use another out folder")
 
 
 @dataclass
@@ -211,7 +275,7 @@ def run_exp1(checkpoint: str | os.PathLike, gates: Sequence[str] | None, seeds: 
              out: str | os.PathLike, planner: Mapping[str, Any] | None = None, runner: SweepRunner | None = None,
              paper: Mapping[str, Sequence[float]] | None = None, plots: bool = True,
              video_seeds: Iterable[int] | None = None, video_env: Mapping[str, Any] | None = None,
-             device="cpu") -> Exp1Result:
+             device="cpu", burn_in: int = BURN_IN) -> Exp1Result:
     """Runs Experiment I: one episode per gate spec and seed on a pre-trained model; writes its table and figures.
 
     Args:
@@ -237,6 +301,8 @@ def run_exp1(checkpoint: str | os.PathLike, gates: Sequence[str] | None, seeds: 
             ``{"camera_name": "front"}`` (the job field ``"video_env"``).
         device: where the episodes run (the job field ``"device"``), e.g.
             ``"cuda"``; the records do not depend on it beyond float rounding.
+        burn_in: unscored episodes that a gate learning online (a budget)
+            runs before each scored one (the job field ``"burn_in"``).
 
     Returns:
         An :class:`Exp1Result`.
@@ -262,9 +328,9 @@ def run_exp1(checkpoint: str | os.PathLike, gates: Sequence[str] | None, seeds: 
     check_gate_specs(gates)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    jobs = _with_videos(episode_jobs(checkpoint, gates, seeds, planner, device), seeds, video_seeds, out / "videos",
-                        video_env)
-    records = _run_jobs(jobs, out / "episodes.jsonl", planner, runner)
+    jobs = _with_videos(episode_jobs(checkpoint, gates, seeds, planner, device, burn_in), seeds, video_seeds,
+                        out / "videos", video_env)
+    records = _run_jobs(jobs, out / "episodes.jsonl", planner, runner, burn_in)
     videos = _missing_videos(jobs)
     rows = table_rows(records, gates, PAPER.get(task, {}) if paper is None else paper)
     paths = write_table(rows, out)

@@ -7,6 +7,7 @@ from .base import DEFAULT_GATE_KEYS, GateDecision, ReplanGate
 from .bicho import BICHO
 from .calibrate import pooled_threshold, threshold_for_rate
 from .cb import CB
+from .combinators import Budget, GateWrapper, MaxAge, Probe, Warmup
 from .fsa import FSA
 from .fut import FUT
 from .n_skip import NSkip
@@ -26,6 +27,11 @@ __all__ = [
     "BICHO",
     "ReturnGap",
     "Spread",
+    "GateWrapper",
+    "MaxAge",
+    "Warmup",
+    "Probe",
+    "Budget",
     "ProjectionGate",
     "KLProjectionGate",
     "gaussian_kl",

@@ -40,6 +40,8 @@ DEFAULT_GATE_KEYS: dict[str, NestedKey] = {
     "reward_scale": K.PLAN_REWARD_SCALE,
     "replan": K.GATE_REPLAN,
     "score": K.GATE_SCORE,
+    "episode_steps": K.GATE_EPISODE_STEPS,
+    "episode_replans": K.GATE_EPISODE_REPLANS,
 }
 """Names a gate's keys go by in :meth:`ReplanGate.set_keys`, with their defaults."""
 
@@ -79,10 +81,9 @@ class ReplanGate(TensorDictModuleBase):
     * ``is_init`` is true (the env was just reset),
     * there is no plan yet (no ``("plan", "action")`` / ``("plan", "step")``
       entry, or a negative step),
-    * the plan is used up (candidate index ``>= H``),
-    * the plan has been followed for :attr:`max_age` steps, when it is set
-      (:meth:`with_max_age`; off by default): any gate becomes "this gate, or
-      N-Skip(``max_age - 1``), whichever replans first".
+    * the plan is used up (candidate index ``>= H``), or older than
+      :meth:`plan_limit` allows (a combinator's cap, e.g.
+      :meth:`with_max_age`).
 
     The other rows are gathered into one flat sub-batch and passed to
     :meth:`trust`, the one method a gate implements. Its score is written for
@@ -146,13 +147,14 @@ class ReplanGate(TensorDictModuleBase):
     def __init__(self):
         super().__init__()
         self._keys = dict(DEFAULT_GATE_KEYS)
-        self.max_age: int | None = None
         self.reset_counters()
 
+    # ----------------------------------------------------------- combinators
     def with_max_age(self, max_age: int | None) -> "ReplanGate":
-        """Forces a replan once a plan has been followed for ``max_age`` steps (``None``: only when used up).
+        """This gate, replanning at the latest once a plan has been followed ``max_age`` steps.
 
-        Returns the gate. The spec parameter ``max_age`` of every gate sets it
+        :class:`~torchrl_aui.gates.MaxAge`; ``None`` returns the gate itself.
+        The spec parameter ``max_age`` of every gate builds it
         (``make_gate("fsa:c=0.9,max_age=15")``).
 
         Examples:
@@ -164,8 +166,38 @@ class ReplanGate(TensorDictModuleBase):
             >>> NSkip(7).with_max_age(3)(td)["gate", "replan"].squeeze(-1).tolist()
             [False, True]
         """
-        self.max_age = check_optional_count("max_age", max_age, type(self).__name__)
-        return self
+        from .combinators import MaxAge
+
+        return self if max_age is None else MaxAge(self, max_age)
+
+    def with_budget(self, rate: float, **options) -> "ReplanGate":
+        """This gate with its threshold moved to replan ``rate`` of the steps: :class:`~torchrl_aui.gates.Budget`."""
+        from .combinators import Budget
+
+        return Budget(self, rate, **options)
+
+    def with_warmup(self, transitions: int) -> "ReplanGate":
+        """PETS until a model fit has seen ``transitions`` transitions, then this gate: :class:`~torchrl_aui.gates.Warmup`."""
+        from .combinators import Warmup
+
+        return Warmup(self, transitions)
+
+    @property
+    def max_age(self) -> int | None:
+        """The longest a plan is followed before a forced replan (``None``: until it is used up)."""
+        return None
+
+    @property
+    def learns_online(self) -> bool:
+        """Whether the gate's decisions depend on the episodes it has already run (a :class:`~torchrl_aui.gates.Budget`)."""
+        return False
+
+    def plan_limit(self, horizon: int) -> int:
+        """Plans with a candidate index ``>=`` this replan by the shared rules; the horizon unless a combinator caps it."""
+        return horizon
+
+    def observe(self, td: TensorDictBase, decision: GateDecision) -> None:
+        """Called by :meth:`decide` with every decision it takes; a no-op unless the gate learns online."""
 
     # ------------------------------------------------------------------ keys
     def set_keys(self, **kwargs: NestedKey) -> "ReplanGate":
@@ -196,11 +228,11 @@ class ReplanGate(TensorDictModuleBase):
 
     @property
     def in_keys(self) -> list[NestedKey]:
-        return [self._keys[n] for n in self.used_key_names] + list(self.primer_specs())
+        return [self._keys[n] for n in self.used_key_names] + list(self.primer_specs()) + list(self.episode_specs())
 
     @property
     def out_keys(self) -> list[NestedKey]:
-        return [self._keys["replan"], self._keys["score"]] + list(self.primer_specs())
+        return [self._keys["replan"], self._keys["score"]] + list(self.primer_specs()) + list(self.episode_specs())
 
     # ---------------------------------------------------------------- hooks
     def trust(self, td: TensorDictBase, step: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -223,6 +255,15 @@ class ReplanGate(TensorDictModuleBase):
 
     def primer_specs(self) -> dict[NestedKey, TensorSpec]:
         """Per-row state the gate keeps in the tensordict: ``{key: spec}``, spec shapes without batch dims."""
+        return {}
+
+    def episode_specs(self) -> dict[NestedKey, TensorSpec]:
+        """Per-row state kept for a whole episode, through replans: ``{key: spec}``; none by default.
+
+        :meth:`trust` reads it (zeros where absent), :meth:`observe` puts its
+        next value in ``decision.state``, and the primer of
+        :class:`~torchrl_aui.gated.GatedPlanner` zeroes it when the env resets.
+        """
         return {}
 
     def bind(self, planner) -> "ReplanGate":
@@ -318,18 +359,19 @@ class ReplanGate(TensorDictModuleBase):
             reset = is_init.reshape(n).to(device=device, dtype=torch.bool)
             forced = forced | reset
             step = step.masked_fill(reset, 0)
-        forced = forced | (step >= (horizon if self.max_age is None else min(horizon, self.max_age)))
+        forced = forced | (step >= self.plan_limit(horizon))
         trusted = torch.zeros(n, dtype=torch.bool, device=device)
         score = torch.full((n,), float("nan"), device=device)
         specs = self.primer_specs()
+        episode = self.episode_specs()
         state = {}
         evaluate = ~forced
         any_eval = bool(evaluate.any())
         if any_eval:
             self._check_inputs(td, batch, horizon)
             rows = evaluate.nonzero().squeeze(-1)
-            sub = td.select(*(self._keys[k] for k in self.required), *specs, strict=False).reshape(n)
-            for key, spec in specs.items():
+            sub = td.select(*(self._keys[k] for k in self.required), *specs, *episode, strict=False).reshape(n)
+            for key, spec in {**specs, **episode}.items():
                 if key not in sub.keys(True):
                     sub.set(key, spec.zero((n,)).to(device))
             if rows.numel() < n:
@@ -353,13 +395,15 @@ class ReplanGate(TensorDictModuleBase):
                 zero[rows[keep]] = sub.get(key)[keep].to(zero.dtype)
             state[key] = zero.reshape(*batch, *spec.shape)
         self.counters["rows"] += n
-        return GateDecision(
+        decision = GateDecision(
             replan=(~trusted).reshape(*batch, 1),
             score=score.reshape(*batch, 1),
             step=step.reshape(*batch, 1),
             forced=forced.reshape(*batch, 1),
             state=state,
         )
+        self.observe(td, decision)
+        return decision
 
     def write(self, td: TensorDictBase, decision: GateDecision) -> TensorDictBase:
         """Writes ``decision`` (replan flag, score, state) to ``td``."""
@@ -427,9 +471,10 @@ def gather_steps(x: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
 
 
 def level_label(name: str, params: dict, level: str = "c", fmt: str = ".2f") -> str:
-    """``NAME`` and the ``level`` parameter (format ``fmt``), then any other parameter: ``FSA0.50,rule=gaussian``."""
+    """``NAME`` and the ``level`` parameter (format ``fmt``; none if absent), then any other: ``FSA0.50,rule=gaussian``."""
     extra = "".join(f",{k}={v}" for k, v in params.items() if k != level)
-    return f"{name.upper()}{float(params.get(level, 0)):{fmt}}{extra}"
+    value = f"{float(params[level]):{fmt}}" if level in params else ""
+    return f"{name.upper()}{value}{extra}"
 
 
 def check_optional_count(name: str, value, owner: str) -> int | None:

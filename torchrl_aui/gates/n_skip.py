@@ -35,8 +35,9 @@ class NSkip(ReplanGate):
 
     @classmethod
     def label(cls, name, params):
-        n = params.get("n", 0)
-        return "Baseline" if n == 0 else f"NSKIP{n}"
+        if "n" not in params:
+            return "NSKIP"
+        return "Baseline" if params["n"] == 0 else f"NSKIP{params['n']}"
 
     def __init__(self, n: int):
         if isinstance(n, bool) or not isinstance(n, numbers.Integral) or n < 0:

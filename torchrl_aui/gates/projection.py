@@ -116,7 +116,8 @@ class ProjectionGate(ReplanGate):
     def label(cls, name, params):
         """``NAME``, the look-ahead in two digits, ``β`` and its value, then any other parameter: ``FUT01β4``."""
         extra = "".join(f",{k}={v}" for k, v in params.items() if k not in ("beta", "lookahead"))
-        return f"{name.upper()}{int(params.get('lookahead', 1)):02d}β{params.get('beta', 0):g}{extra}"
+        beta = f"β{params['beta']:g}" if "beta" in params else ""
+        return f"{name.upper()}{int(params.get('lookahead', 1)):02d}{beta}{extra}"
 
     def __init__(self, beta: float, lookahead: int, *, planner=None, particles: int | None = None,
                  reduce: str = "sum", align: str = "time", window: str = "remaining"):

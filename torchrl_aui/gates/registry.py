@@ -7,6 +7,14 @@ A gate spec is ``name`` or ``name:param=value,param=value``, e.g.
 as integers, then floats, then text (``true``/``false`` are booleans,
 ``none`` is ``None``); :func:`make_gate` checks them against the gate's
 constructor and names the gate, the parameter and the value it refuses.
+
+Every gate also takes the parameters of the combinators
+(:mod:`~torchrl_aui.gates.combinators`): ``max_age=k``
+(:class:`~torchrl_aui.gates.MaxAge`), ``warmup=transitions``
+(:class:`~torchrl_aui.gates.Warmup`) and ``budget=rate`` with its options
+``budget_memory``, ``budget_gain`` and ``budget_integral`` (:class:`~torchrl_aui.gates.Budget`;
+the gate's threshold is then only where it starts, and may be left out:
+``spread:budget=0.15``). They wrap in that order, the budget outermost.
 """
 from __future__ import annotations
 
@@ -14,6 +22,7 @@ import inspect
 
 from .base import ReplanGate
 from .bicho import BICHO
+from .combinators import Budget, GateWrapper, MaxAge, Warmup
 from .cb import CB
 from .fsa import FSA
 from .fut import FUT
@@ -107,14 +116,21 @@ def make_gate(spec: str | tuple[str, dict], **overrides) -> ReplanGate:
         raise KeyError(f"unknown gate {name!r}; known gates: {sorted(GATES) + ['baseline']}")
     cls = GATES[name]
     params.update(overrides)
-    max_age = params.pop("max_age", None)
+    wrap = {k: params.pop(k) for k in COMBINATOR_PARAMS if k in params}
+    if "budget" in wrap and cls.threshold_name and cls.threshold_name not in params:
+        params[cls.threshold_name] = cls.initial_threshold
+    if "budget" not in wrap and any(k.startswith("budget_") for k in wrap):
+        raise TypeError(f"gate spec {text!r}: {sorted(k for k in wrap if k.startswith('budget_'))} "
+                        f"need budget=<rate>")
     init = _init_params(cls)
     types = _param_types(init)
     accepted = list(types)
-    takes = ", ".join(f"{k} ({t})" if t else k for k, t in types.items()) + ", and max_age (int, every gate)"
+    takes = (", ".join(f"{k} ({t})" if t else k for k, t in types.items())
+             + ", and, every gate, " + ", ".join(COMBINATOR_PARAMS))
     unknown = sorted(set(params) - set(accepted))
     if unknown:
-        raise TypeError(f"gate spec {text!r}: gate {name!r} takes {accepted} and max_age, got unknown {unknown}")
+        raise TypeError(f"gate spec {text!r}: gate {name!r} takes {accepted} and, as every gate, "
+                        f"{list(COMBINATOR_PARAMS)}, got unknown {unknown}")
     missing = [p.name for p in init if p.default is inspect.Parameter.empty and p.name not in params]
     if missing:
         raise TypeError(f"gate spec {text!r}: gate {name!r} needs {missing}; it takes {takes}")
@@ -126,9 +142,24 @@ def make_gate(spec: str | tuple[str, dict], **overrides) -> ReplanGate:
             raise ValueError(f"gate spec {text!r}: gate {name!r}, parameter {key!r} must be "
                              f"{_NUMERIC[kind]}, got {value!r}; {name!r} takes {takes}")
     try:
-        return cls(**params).with_max_age(max_age)
+        return _wrapped(cls(**params), wrap)
     except (TypeError, ValueError) as err:
         raise type(err)(f"gate spec {text!r}: {err}") from err
+
+
+COMBINATOR_PARAMS = ("max_age", "warmup", "budget", "budget_memory", "budget_gain", "budget_integral")
+"""Spec parameters every gate takes: they wrap it in a combinator (:func:`make_gate`)."""
+
+
+def _wrapped(gate: ReplanGate, wrap: dict) -> ReplanGate:
+    if wrap.get("max_age") is not None:
+        gate = MaxAge(gate, wrap["max_age"])
+    if wrap.get("warmup") is not None:
+        gate = Warmup(gate, wrap["warmup"])
+    if wrap.get("budget") is not None:
+        options = {k[len("budget_"):]: v for k, v in wrap.items() if k.startswith("budget_")}
+        gate = Budget(gate, wrap["budget"], **options)
+    return gate
 
 
 def _spec_text(name: str, params: dict) -> str:
@@ -203,6 +234,8 @@ def describe_gate(gate: ReplanGate) -> str:
             if attr in state and isinstance(state[attr], _PLAIN):
                 parts.append(f"{name}={state[attr]!r}")
                 break
+    if isinstance(gate, GateWrapper):
+        parts.insert(0, describe_gate(gate.gate))
     return f"{type(gate).__name__}({', '.join(parts)})"
 
 
@@ -213,9 +246,27 @@ def gate_label(spec: str | tuple[str, dict]) -> str:
     ``CB0.50``, ``FUT01β4``, ``BICHO10β64``, ``Baseline``. An unregistered
     name gets the base class's default.
 
+    A combinator's parameters follow the gate's label: ``,max_age=15``,
+    ``WARMUP<transitions>-`` before it, and ``@<rate>`` for a budget (the
+    gate's threshold is then left out, being only where the budget starts).
+
     Examples:
         >>> gate_label("fut:beta=4,lookahead=1"), gate_label("nskip:n=0"), gate_label("fsa:c=0.5")
         ('FUT01β4', 'Baseline', 'FSA0.50')
+        >>> gate_label("spread:budget=0.2"), gate_label("fsa:c=0.9,max_age=15"), gate_label("nskip:n=24,warmup=1350")
+        ('SPREAD@0.2', 'FSA0.90,max_age=15', 'WARMUP1350-NSKIP24')
     """
     name, params = parse_gate_spec(spec) if isinstance(spec, str) else (spec[0].lower(), dict(spec[1]))
-    return GATES.get(name, ReplanGate).label(name, params)
+    cls = GATES.get(name, ReplanGate)
+    wrap = {k: params.pop(k) for k in COMBINATOR_PARAMS if k in params}
+    if "budget" in wrap:
+        params.pop(cls.threshold_name, None)
+    label = cls.label(name, params)
+    if wrap.get("max_age") is not None:
+        label += f",max_age={wrap['max_age']}"
+    if wrap.get("warmup") is not None:
+        label = f"WARMUP{wrap['warmup']}-{label}"
+    if wrap.get("budget") is not None:
+        options = "".join(f",{k[len('budget_'):]}={v}" for k, v in wrap.items() if k.startswith("budget_"))
+        label += f"@{wrap['budget']:g}{options}"
+    return label

@@ -1,0 +1,571 @@
+"""Gates made from gates: a plan-age cap, a warm-up schedule, a score probe and a replanning budget.
+
+Each combinator is a :class:`GateWrapper`: a :class:`~torchrl_aui.gates.ReplanGate`
+that shares its inner gate's keys, required entries, per-plan state,
+planner binding and counters, and changes one thing. They work with every
+gate and with each other (``Budget(MaxAge(FSA(0.9), 15), 0.2)``). The spec
+parameters ``max_age``, ``warmup`` and ``budget`` of every gate build them
+(:func:`~torchrl_aui.gates.make_gate`).
+"""
+from __future__ import annotations
+
+import math
+import numbers
+
+import torch
+from tensordict import TensorDictBase
+
+from torchrl.data import Unbounded
+
+from .base import GateDecision, ReplanGate, check_optional_count
+
+__all__ = ["GateWrapper", "MaxAge", "Warmup", "Probe", "Budget"]
+
+MAX_LOG_STEP = 8.0
+"""The largest ``|log|`` of the factor by which a budget corrects its threshold."""
+
+GAIN = 5.0
+"""The default gain of a budget's within-episode correction (``docs/gates.md``, "Budgets", says how it was chosen)."""
+
+
+class GateWrapper(ReplanGate):
+    """Base class of the combinators: behaves as ``gate`` except where a subclass overrides.
+
+    The wrapper and the gate share one key map (``set_keys`` on either
+    renames both) and one ``counters`` dict. The shared rules
+    (:meth:`~torchrl_aui.gates.ReplanGate.plan_limit`), :meth:`trust`,
+    :meth:`observe` and :meth:`on_model_update` go down the chain, so a
+    combinator composes with any gate, a combinator included.
+
+    Args:
+        gate: the gate to wrap.
+    """
+
+    def __init__(self, gate: ReplanGate):
+        if not isinstance(gate, ReplanGate):
+            raise TypeError(f"{type(self).__name__} wraps a ReplanGate, got {type(gate).__name__}")
+        super().__init__()
+        self.gate = gate
+        self._keys = gate._keys
+        self.counters = gate.counters
+
+    @property
+    def required(self) -> tuple[str, ...]:
+        return self.gate.required
+
+    @property
+    def needs_planner(self) -> bool:
+        return self.gate.needs_planner
+
+    @property
+    def strict(self) -> bool:
+        return self.gate.strict
+
+    @property
+    def threshold_name(self) -> str:
+        return self.gate.threshold_name
+
+    @property
+    def initial_threshold(self) -> float:
+        return self.gate.initial_threshold
+
+    @property
+    def threshold(self) -> float:
+        return self.gate.threshold
+
+    @property
+    def planner(self):
+        """The planner the innermost gate re-projects through (``None`` if unbound or not needed)."""
+        return getattr(self.gate, "planner", None)
+
+    @property
+    def max_age(self) -> int | None:
+        return self.gate.max_age
+
+    @property
+    def learns_online(self) -> bool:
+        return self.gate.learns_online
+
+    @property
+    def refits_on_model_update(self) -> bool:
+        return self.gate.refits_on_model_update
+
+    @property
+    def innermost(self) -> ReplanGate:
+        """The gate at the bottom of the chain of combinators."""
+        gate = self.gate
+        while isinstance(gate, GateWrapper):
+            gate = gate.gate
+        return gate
+
+    def trust(self, td, step):
+        return self.gate.trust(td, step)
+
+    def primer_specs(self):
+        return self.gate.primer_specs()
+
+    def episode_specs(self):
+        return self.gate.episode_specs()
+
+    def plan_limit(self, horizon: int) -> int:
+        return self.gate.plan_limit(horizon)
+
+    def observe(self, td: TensorDictBase, decision: GateDecision) -> None:
+        self.gate.observe(td, decision)
+
+    def bind(self, planner) -> "GateWrapper":
+        self.gate.bind(planner)
+        return self
+
+    def on_model_update(self, model, data: TensorDictBase) -> None:
+        self.gate.on_model_update(model, data)
+
+    def threshold_from_score(self, score: float) -> float:
+        return self.gate.threshold_from_score(score)
+
+    def reset_counters(self) -> None:
+        gate = self._modules.get("gate")
+        if gate is None:
+            return super().reset_counters()
+        gate.reset_counters()
+        self.counters = gate.counters
+
+    def extra_repr(self) -> str:
+        return ""
+
+
+class MaxAge(GateWrapper):
+    """``gate``, or N-Skip(``max_age - 1``), whichever replans first.
+
+    A plan followed for ``max_age`` steps is replanned by the shared rules
+    (a forced replan: ``gate`` is not asked and its score is NaN).
+
+    Args:
+        gate: the gate to cap.
+        max_age: an integer ``>= 1``.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl_aui.gates import NSkip
+        >>> td = TensorDict({("plan", "action"): torch.zeros(3, 8, 1),
+        ...                  ("plan", "step"): torch.tensor([[0], [1], [2]])}, [3])
+        >>> MaxAge(NSkip(7), 2)(td)["gate", "replan"].squeeze(-1).tolist()
+        [False, True, True]
+    """
+
+    def __init__(self, gate: ReplanGate, max_age: int):
+        super().__init__(gate)
+        value = check_optional_count("max_age", max_age, type(gate).__name__)
+        if value is None:
+            raise ValueError(f"MaxAge: max_age must be an integer >= 1, got {max_age!r}")
+        self._max_age = value
+
+    @property
+    def max_age(self) -> int:
+        inner = self.gate.max_age
+        return self._max_age if inner is None else min(inner, self._max_age)
+
+    def with_max_age(self, max_age: int | None) -> ReplanGate:
+        """The same gate with another cap (``None``: none)."""
+        return self.gate.with_max_age(max_age)
+
+    def plan_limit(self, horizon: int) -> int:
+        return min(self.gate.plan_limit(horizon), self._max_age)
+
+    def extra_repr(self) -> str:
+        return f"max_age={self._max_age}"
+
+
+class Warmup(GateWrapper):
+    """PETS (a forced replan at every step) until a model fit has seen ``transitions`` transitions, then ``gate``.
+
+    The count is the largest ``data`` that
+    :meth:`~torchrl_aui.gates.ReplanGate.on_model_update` has passed
+    (the online trainer passes the last ``refit_window`` transitions, so
+    ``transitions`` must not exceed ``refit_window``). It is saved with the
+    gate's ``state_dict``, so a resumed run switches where the uninterrupted
+    one did.
+
+    Args:
+        gate: the gate to use once warm.
+        transitions: an integer ``>= 0``.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl_aui.gates import NSkip
+        >>> gate = Warmup(NSkip(3), 100)
+        >>> td = TensorDict({("plan", "action"): torch.zeros(1, 8, 1), ("plan", "step"): torch.tensor([[0]])}, [1])
+        >>> gate(td)["gate", "replan"].item()
+        True
+        >>> gate.on_model_update(None, TensorDict({}, [150]))
+        >>> gate(td)["gate", "replan"].item()
+        False
+    """
+
+    def __init__(self, gate: ReplanGate, transitions: int):
+        super().__init__(gate)
+        if isinstance(transitions, bool) or not isinstance(transitions, numbers.Integral) or transitions < 0:
+            raise ValueError(f"Warmup: transitions must be an integer >= 0, got {transitions!r}")
+        self.transitions = int(transitions)
+        self.seen = 0
+
+    @property
+    def warm(self) -> bool:
+        """Whether the warm-up is over."""
+        return self.seen >= self.transitions
+
+    @property
+    def refits_on_model_update(self) -> bool:
+        return True
+
+    def plan_limit(self, horizon: int) -> int:
+        return self.gate.plan_limit(horizon) if self.warm else 0
+
+    def on_model_update(self, model, data: TensorDictBase) -> None:
+        self.seen = max(self.seen, int(data.shape[0]))
+        self.gate.on_model_update(model, data)
+
+    def get_extra_state(self) -> dict:
+        return {"seen": self.seen}
+
+    def set_extra_state(self, state: dict) -> None:
+        self.seen = int(state["seen"])
+
+    def extra_repr(self) -> str:
+        return f"transitions={self.transitions}, seen={self.seen}"
+
+
+class Probe(GateWrapper):
+    """Decides as ``gate``; every probe gate scores the same rows, recorded in :attr:`log`, not acted upon.
+
+    :attr:`log` gets one ``(step, {name: score})`` per row that ``gate``
+    judged, ``step`` being the candidate plan index. Probes that re-project
+    are bound to the planner with ``gate``.
+
+    Args:
+        gate: the gate that decides.
+        probes: ``{name: gate}``, the gates to score with.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl_aui.gates import NSkip, Spread
+        >>> gate = Probe(NSkip(3), {"spread": Spread(1.0)})
+        >>> td = TensorDict({("plan", "action"): torch.zeros(1, 4, 1), ("plan", "step"): torch.tensor([[0]]),
+        ...                  ("plan", "obs", "scale"): torch.full((1, 4, 2), 0.3)}, [1])
+        >>> gate(td)["gate", "replan"].item(), gate.log
+        (False, [(1, {'spread': 0.42426...})])
+    """
+
+    def __init__(self, gate: ReplanGate, probes: dict[str, ReplanGate]):
+        super().__init__(gate)
+        self.probes = torch.nn.ModuleDict(probes)
+        self.log: list[tuple[int, dict[str, float]]] = []
+
+    @property
+    def required(self) -> tuple[str, ...]:
+        names = [*self.gate.required, *(n for g in self.probes.values() for n in g.required)]
+        return tuple(dict.fromkeys(names))
+
+    @property
+    def needs_planner(self) -> bool:
+        return self.gate.needs_planner or any(g.needs_planner for g in self.probes.values())
+
+    def bind(self, planner) -> "Probe":
+        for gate in [self.gate, *self.probes.values()]:
+            if gate.needs_planner:
+                gate.bind(planner)
+        return self
+
+    def trust(self, td, step):
+        ok, score = self.gate.trust(td, step)
+        readings = {name: gate.trust(td, step)[1].tolist() for name, gate in self.probes.items()}
+        for row, age in enumerate(step.tolist()):
+            self.log.append((age, {name: values[row] for name, values in readings.items()}))
+        return ok, score
+
+
+class Budget(GateWrapper):
+    """Holds ``gate``'s replanning rate at ``rate`` of the steps, while the model and its scores change.
+
+    ``gate`` scores every row as it always does; the budget trusts a row iff
+    that score is at most a threshold of its own (below it, for a strict
+    gate), in the score's units, whatever the gate's own threshold. The
+    threshold has two factors:
+
+    * ``theta``, read off a *reference*, the decisions of the last ``memory``
+      episodes: the score that would have replanned ``rate`` of the
+      reference's steps, forced replans included
+      (:func:`~torchrl_aui.gates.threshold_for_rate`);
+    * ``exp(u)``, a correction in log space, ``u = drift + gain * (c - e) /
+      (rate * T)``. ``c`` is what the row has spent of its ``rate * T``
+      replans in this episode and ``e`` what the reference's *profile*
+      expected by this step (the share of the reference's replans made
+      before it). This is online quantile tracking with the profile in place
+      of a constant target: a swing-up that took 40 % of the replans keeps
+      them, rather than the rate being evened out over the episode, and a
+      model whose scores moved since the last episode is followed within
+      this one. ``drift`` carries the part of the correction that persisted:
+      after each episode it moves by ``integral`` times the episode's mean
+      of ``u - drift``, so that a model whose scores shrink every episode (a
+      learning one) is met at the start of the next.
+
+    The correction is bounded to ``exp(±8)`` and applies to positive
+    thresholds (the scores of every gate here are ``>= 0``). In the first
+    episode the reference is the open episode itself, without the
+    correction, and before it holds ``min_scores`` scores the gate's own
+    verdict decides.
+
+    An episode of the budget runs from one reset of the batch's first row
+    (``is_init``, which :meth:`~torchrl_aui.gated.GatedPlanner.prepare_env`
+    provides) to the next. Where the state lives:
+
+    * each row's steps and replans in the episode are tensordict entries
+      (:meth:`episode_specs`, ``("gate", "episode", ...)``), zeroed by the
+      primer when the env resets;
+    * the reference, ``drift`` and :attr:`history` are module state shared
+      by all rows of the batch, like FSA's error sample. It is saved with
+      ``state_dict`` (extra state, so a checkpoint resumes it exactly) and
+      is not a buffer, so a collector's weight update does not overwrite
+      it. Each process of a multi-process collector holds its own copy,
+      which holds the rate of its own envs.
+
+    Args:
+        gate: a thresholded gate (its score rises as the plan is trusted less).
+        rate: the target fraction of steps that replan, in ``(0, 1]``.
+        memory: how many past episodes make the reference (``>= 1``).
+        gain: gain of the within-episode correction, ``>= 0`` (0: one
+            threshold per episode): a row one replan ahead of its profile
+            raises its threshold by a factor ``exp(gain / (rate * T))``.
+        integral: the share of an episode's mean correction carried into
+            ``drift``, ``>= 0``.
+        min_scores: the fewest scores a threshold is read from.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl_aui.gates import Spread
+        >>> gate = Budget(Spread(tau=1.0), rate=0.5, min_scores=4)
+        >>> scale = torch.linspace(0.1, 1.0, 10).view(1, 10, 1)
+        >>> td = TensorDict({("plan", "action"): torch.zeros(1, 10, 1), ("plan", "obs", "scale"): scale}, [1])
+        >>> for episode in range(3):
+        ...     for t in range(8):
+        ...         td["is_init"], td["plan", "step"] = torch.tensor([[t == 0]]), torch.tensor([[t]])
+        ...         td = gate(td)
+        >>> [round(h["rate"], 3) for h in gate.history]
+        [0.5, 0.5]
+    """
+
+    def __init__(self, gate: ReplanGate, rate: float, *, memory: int = 1, gain: float = GAIN,
+                 integral: float = 0.5, min_scores: int = 10):
+        super().__init__(gate)
+        rate = float(rate)
+        if not 0.0 < rate <= 1.0:
+            raise ValueError(f"Budget: rate is a fraction of steps in (0, 1], got {rate}")
+        for name, value in (("memory", memory), ("min_scores", min_scores)):
+            if check_optional_count(name, value, "Budget") is None:
+                raise ValueError(f"Budget: {name} must be an integer >= 1, got None")
+        self.gain = _nonnegative("gain", gain)
+        self.integral = _nonnegative("integral", integral)
+        self.rate, self.memory, self.min_scores = rate, int(memory), int(min_scores)
+        self.drift = 0.0
+        self.history: list[dict] = []
+        self._past: list[dict] = []
+        self._open = _Episode()
+        self._ref: _Reference | None = None
+
+    @property
+    def learns_online(self) -> bool:
+        return True
+
+    @property
+    def threshold_name(self) -> str:
+        return ""
+
+    @property
+    def theta(self) -> float | None:
+        """The reference's threshold for ``rate``, before the correction (``None`` before there is a reference)."""
+        ref = self._reference()
+        if ref is None:
+            return None
+        return float(ref.thresholds(torch.tensor([self.rate], dtype=torch.float64), self.strict)[0])
+
+    def episode_specs(self):
+        specs = dict(self.gate.episode_specs())
+        for name in ("episode_steps", "episode_replans"):
+            specs[self._keys[name]] = Unbounded(shape=(1,), dtype=torch.int64)
+        return specs
+
+    def trust(self, td, step):
+        ok, score = self.gate.trust(td, step)
+        ref = self._reference()
+        if ref is None:
+            return ok, score
+        theta = ref.thresholds(torch.full(score.shape, self.rate, dtype=torch.float64), self.strict)
+        if self._ref is not None:
+            steps = td.get(self._keys["episode_steps"]).reshape(-1).to("cpu")
+            spent = td.get(self._keys["episode_replans"]).reshape(-1).to("cpu", torch.float64)
+            budget = self.rate * ref.length
+            u = self.drift + self.gain * (spent - budget * ref.share_before(steps)) / budget
+            u = u.clamp(-MAX_LOG_STEP, MAX_LOG_STEP)
+            self._open.corrections += float(u.sum())
+            self._open.corrected += u.numel()
+            theta = torch.where(theta > 0, theta * u.exp(), theta)
+        theta = theta.to(score)
+        return (score < theta) if self.strict else (score <= theta), score
+
+    def observe(self, td: TensorDictBase, decision: GateDecision) -> None:
+        self.gate.observe(td, decision)
+        is_init = td.get(self._keys["is_init"], None)
+        if is_init is None:
+            raise KeyError(f"Budget needs {self._keys['is_init']!r} to tell episodes apart: append torchrl's "
+                           f"InitTracker to the env (GatedPlanner.prepare_env does)")
+        reset = is_init.reshape(-1).to(torch.bool)
+        if bool(reset[0]) and self._open.calls:
+            self._close()
+        steps, spent = (_entry(td, self._keys[name], reset) for name in ("episode_steps", "episode_replans"))
+        replan = decision.replan.reshape(-1)
+        self._open.add(decision.score.reshape(-1), decision.forced.reshape(-1), replan, steps)
+        shape = decision.replan.shape
+        decision.state[self._keys["episode_steps"]] = (steps + 1).reshape(shape)
+        decision.state[self._keys["episode_replans"]] = (spent + replan.to(spent.device, torch.long)).reshape(shape)
+
+    def _reference(self) -> "_Reference | None":
+        """The past episodes, or with the open one while they hold fewer than ``min_scores`` scores."""
+        if self._ref is not None:
+            return self._ref
+        if sum(e["scores"].numel() for e in self._past) >= self.min_scores:
+            self._ref = _Reference(self._past)
+            return self._ref
+        ref = _Reference([*self._past, self._open.packed()])
+        return ref if ref.scores.numel() >= self.min_scores else None
+
+    def _close(self) -> None:
+        """Ends the open episode: the episode in :attr:`history`, ``drift``, the new reference.
+
+        An episode of one call is dropped: a collector calls its policy once
+        on a reset to learn its outputs.
+        """
+        if self._open.calls == 1:
+            self._open = _Episode()
+            return
+        episode = self._open.packed()
+        self.history.append({"rate": episode["replans"] / episode["steps"], "steps": episode["steps"],
+                             "theta": self.theta, "drift": self.drift})
+        if episode["corrected"]:
+            self.drift += self.integral * (episode["corrections"] / episode["corrected"] - self.drift)
+        self._past = (self._past + [episode])[-self.memory:]
+        self._open, self._ref = _Episode(), None
+
+    def get_extra_state(self) -> dict:
+        return {"drift": self.drift, "history": list(self.history), "past": list(self._past),
+                "open": self._open.packed()}
+
+    def set_extra_state(self, state: dict) -> None:
+        self.drift = float(state["drift"])
+        self.history = [dict(h) for h in state["history"]]
+        self._past = [dict(e) for e in state["past"]]
+        self._open, self._ref = _Episode.from_packed(state["open"]), None
+
+    def extra_repr(self) -> str:
+        return f"rate={self.rate}, memory={self.memory}, gain={self.gain}, integral={self.integral}"
+
+
+def _nonnegative(name: str, value: float) -> float:
+    value = float(value)
+    if not value >= 0.0:
+        raise ValueError(f"Budget: {name} must be >= 0, got {value}")
+    return value
+
+
+def _entry(td: TensorDictBase, key, reset: torch.Tensor) -> torch.Tensor:
+    """The per-row episode counter ``key`` (``[N]`` int64), 0 where absent or where the row was just reset."""
+    value = td.get(key, None)
+    n = reset.numel()
+    if value is None:
+        return torch.zeros(n, dtype=torch.long, device=reset.device)
+    return value.reshape(n).long().masked_fill(reset.to(value.device), 0)
+
+
+class _Episode:
+    """What a budget records of the open episode: scores, forced replans, and replans by step of the episode."""
+
+    def __init__(self):
+        self.scores: list[torch.Tensor] = []
+        self.forced = self.steps = self.replans = self.calls = self.corrected = 0
+        self.corrections = 0.0
+        self.by_step = torch.zeros(0, dtype=torch.float64)
+        self.rows = torch.zeros(0, dtype=torch.float64)
+
+    def add(self, score: torch.Tensor, forced: torch.Tensor, replan: torch.Tensor, step: torch.Tensor) -> None:
+        self.scores.append(score[~torch.isnan(score)].detach().to("cpu", torch.float64))
+        self.forced += int(forced.sum())
+        self.steps += score.numel()
+        self.calls += 1
+        self.replans += int(replan.sum())
+        step = step.to("cpu")
+        size = int(step.max()) + 1
+        if size > self.rows.numel():
+            pad = size - self.rows.numel()
+            self.by_step = torch.cat([self.by_step, torch.zeros(pad, dtype=torch.float64)])
+            self.rows = torch.cat([self.rows, torch.zeros(pad, dtype=torch.float64)])
+        self.by_step.index_add_(0, step, replan.to("cpu", torch.float64))
+        self.rows.index_add_(0, step, torch.ones_like(step, dtype=torch.float64))
+
+    def packed(self) -> dict:
+        scores = torch.cat(self.scores) if self.scores else torch.zeros(0, dtype=torch.float64)
+        return {"scores": scores, "forced": self.forced, "steps": self.steps, "replans": self.replans,
+                "calls": self.calls, "corrections": self.corrections, "corrected": self.corrected,
+                "by_step": self.by_step.clone(), "rows": self.rows.clone()}
+
+    @classmethod
+    def from_packed(cls, packed: dict) -> "_Episode":
+        episode = cls()
+        episode.scores = [packed["scores"]]
+        episode.forced, episode.steps, episode.replans = packed["forced"], packed["steps"], packed["replans"]
+        episode.calls, episode.corrections, episode.corrected = packed["calls"], packed["corrections"], packed["corrected"]
+        episode.by_step, episode.rows = packed["by_step"].clone(), packed["rows"].clone()
+        return episode
+
+
+class _Reference:
+    """The episodes a budget reads its thresholds from: sorted scores, forced count, and the spending profile."""
+
+    def __init__(self, episodes: list[dict]):
+        self.scores = torch.cat([e["scores"] for e in episodes]).sort().values
+        self.forced = sum(e["forced"] for e in episodes)
+        self.steps = sum(e["steps"] for e in episodes)
+        size = max(e["rows"].numel() for e in episodes)
+        by_step = torch.zeros(size, dtype=torch.float64)
+        rows = torch.zeros(size, dtype=torch.float64)
+        for e in episodes:
+            by_step[: e["rows"].numel()] += e["by_step"]
+            rows[: e["rows"].numel()] += e["rows"]
+        self.length = size
+        mean = by_step / rows.clamp_min(1.0)
+        cumulative = torch.cat([torch.zeros(1, dtype=torch.float64), mean.cumsum(0)])
+        total = float(cumulative[-1])
+        flat = torch.arange(size + 1, dtype=torch.float64) / max(size, 1)
+        self._share = cumulative / total if total > 0 else flat
+
+    def share_before(self, step: torch.Tensor) -> torch.Tensor:
+        """The share of an episode's replans that the reference made before episode step ``step`` (``[N]``)."""
+        return self._share[step.clamp(0, self.length)]
+
+    def thresholds(self, level: torch.Tensor, strict: bool) -> torch.Tensor:
+        """The score threshold that replans a fraction ``level`` (``[N]``) of the reference's steps: ``[N]``."""
+        s, m = self.scores, self.scores.numel()
+        want = torch.round(level * self.steps) - self.forced
+        index = (m - want - 1).clamp(0, m - 1).long()
+        theta = s[index]
+        if strict:
+            theta = torch.where(want > 0, torch.nextafter(theta, torch.full_like(theta, math.inf)), theta)
+            theta = torch.where(want <= 0, torch.nextafter(s[-1:].expand_as(theta), torch.full_like(theta, math.inf)),
+                                theta)
+            theta = torch.where(want >= m, s[:1].expand_as(theta), theta)
+        else:
+            theta = torch.where(want >= m, torch.nextafter(s[:1].expand_as(theta), torch.full_like(theta, -math.inf)),
+                                theta)
+        return theta
