@@ -366,3 +366,30 @@ def test_halfcheetah_gpu_script_runs_its_experiment_on_cpu(tmp_path):
     assert float(rows["FUT01β0.1"]["paper Rw"]) == 12605.52  # the paper's online HalfCheetah row
     metrics = out / "Baseline" / "seed0" / "metrics.csv"
     assert len(metrics.read_text().splitlines()) == 1 + 2  # the random episode and one planner episode
+
+
+def test_budget_online_compares_budgets_with_nskip_and_pets(tmp_path, capsys):
+    import csv
+
+    from torchrl_aui.experiments import run_exp2
+
+    gates = ["baseline", "nskip:n=2", "spread:budget=0.34,budget_min_scores=3"]
+    run_exp2("test_point1d", gates, [0, 1], episodes=4, out=tmp_path / "runs")
+    bench = _load_benchmark("budget_online")
+    path = tmp_path / "budget_online.csv"
+    path.write_text("task,method\nother_task,KEPT\n")
+    rows = bench.main(["--runs", str(tmp_path / "runs"), "--task", "test_point1d", "--out", str(tmp_path / "out"),
+                       "--csv", str(path), "--burn-in", "1", "--split", "10"])
+    by = {r["method"]: r for r in rows}
+    assert set(by) == {"Baseline", "NSKIP2", "SPREAD@0.34,min_scores=3"}
+    assert by["Baseline"]["reward_ratio"] == 1.0 and by["Baseline"]["flops_ratio"] == 1.0
+    assert by["NSKIP2"]["replan_rate"] == pytest.approx(1 / 3) and by["NSKIP2"]["rate_err_max"] < 0.04
+    budget = by["SPREAD@0.34,min_scores=3"]
+    assert budget["target_rate"] == 0.34 and 0 <= budget["rate_err_max"] <= 0.66
+    assert budget["diff_ci_low"] <= budget["diff_vs_nskip"] <= budget["diff_ci_high"]  # paired with NSKIP2
+    assert 0 <= budget["early_rate"] <= 1 and 0 <= budget["late_rate"] <= 1
+    written = list(csv.DictReader(open(path)))
+    assert [r["method"] for r in written] == ["KEPT", "Baseline", "NSKIP2", "SPREAD@0.34,min_scores=3"]
+    assert list(written[1]) == list(bench.COLUMNS)
+    assert (tmp_path / "out" / "budget_online.png").stat().st_size > 0
+    assert "| SPREAD@0.34,min_scores=3 | 0.34 | 2 |" in capsys.readouterr().out

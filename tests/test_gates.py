@@ -11,7 +11,8 @@ import torch
 from tensordict import TensorDict
 
 from torchrl_aui import keys as K
-from torchrl_aui.gates import BICHO, CB, FSA, FUT, NSkip, ReplanGate, ReturnGap, Spread, gaussian_kl, make_gate
+from torchrl_aui.gates import (BICHO, CB, FSA, FUT, Budget, MaxAge, NSkip, Probe, ReplanGate, ReturnGap, Spread, Warmup,
+                               gaussian_kl, make_gate)
 from torchrl_aui.gates.calibrate import pooled_threshold, threshold_for_rate
 from torchrl_aui.models import ProbabilisticEnsemble
 from torchrl_aui.planners import CEMPlanner, EnsembleModelEnv, ICEMPlanner
@@ -95,7 +96,13 @@ GATES = {
     "spread": lambda p: Spread(1.2),
     "spread_model": lambda p: Spread(0.8, uncertainty="model"),
     "spread_epistemic": lambda p: Spread(0.6, uncertainty="epistemic"),
+    "fsa_max_age": lambda p: MaxAge(FSA(0.5).calibrate(torch.linspace(0.0, 3.0, 11)), 4),
+    "nskip_warm": lambda p: Warmup(NSkip(2), 0),
+    "spread_probed": lambda p: Probe(Spread(1.2), {"cb": CB(1.5), "fut": FUT(20.0, 2, planner=p)}),
+    "fut_budget": lambda p: Budget(FUT(20.0, 2, planner=p), 0.3),
+    "spread_budget_capped": lambda p: Budget(MaxAge(Spread(1.2), 4), 0.3),
 }
+"""Every gate and every combinator: each must keep the contract below."""
 
 
 # ------------------------------------------------------------------ contract

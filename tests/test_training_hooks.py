@@ -1,5 +1,6 @@
 """The trainer hooks of ``torchrl_aui.training.hooks``, each on its own, and a user hook through ``train``."""
 import csv
+import json
 import math
 import shutil
 
@@ -136,13 +137,16 @@ def test_metrics_hook_writes_rows_csv_and_logger(tmp_path):
         totals.update(replans=totals["replans"] + replans, plan_calls=totals["plan_calls"] + replans,
                       plan_time=totals["plan_time"] + 0.5 * iteration)
         batch = transitions(30)
+        if iteration:
+            batch["gate", "replan"] = (torch.arange(30) % 3 == 0).unsqueeze(-1)
         hook.end_episode(batch)
         ctx.fit_metrics = {"train_nll": -1.0 - iteration, "train_mse": 0.1, "holdout_nll": -0.5, "holdout_mse": 0.2}
         hook.record()
         hook.write()
 
     random, planned = ctx.rows
-    assert set(random) == set(planned) == set(METRICS)
+    assert set(random) == set(planned) == {*METRICS, "replanned"}
+    assert planned["replanned"] == "100" * 10 and random["replanned"] == ""
     assert random["replans"] == 0 and planned["replans"] == 12 and planned["plan_calls"] == 12
     assert planned["replan_rate"] == pytest.approx(12 / 30) and planned["steps"] == 30
     assert planned["plan_time"] == 0.5 and random["plan_time"] == 0.0
@@ -153,6 +157,8 @@ def test_metrics_hook_writes_rows_csv_and_logger(tmp_path):
         planned["episode_time"] + planned["train_time"] + planned["log_time"])
     written = list(csv.DictReader(open(tmp_path / "metrics.csv")))
     assert list(written[0]) == list(METRICS) and len(written) == 2
+    decisions = [json.loads(line) for line in (tmp_path / "decisions.jsonl").read_text().splitlines()]
+    assert decisions == [{"iteration": 0, "replanned": ""}, {"iteration": 1, "replanned": "100" * 10}]
     assert float(written[1]["replans"]) == 12 and float(written[1]["train_nll"]) == -2.0
     logged = {(name, step): value for name, value, step in logger.scalars}
     assert logged[("replans", 1)] == 12 and logged[("episode_reward", 0)] == random["episode_reward"]

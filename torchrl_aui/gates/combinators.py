@@ -262,7 +262,16 @@ class Probe(GateWrapper):
     def __init__(self, gate: ReplanGate, probes: dict[str, ReplanGate]):
         super().__init__(gate)
         self.probes = torch.nn.ModuleDict(probes)
+        for probe in self.probes.values():
+            probe.set_keys(**self._keys)
         self.log: list[tuple[int, dict[str, float]]] = []
+
+    def set_keys(self, **kwargs) -> "Probe":
+        """Renames the keys of the gate and of every probe."""
+        super().set_keys(**kwargs)
+        for probe in self.probes.values():
+            probe.set_keys(**kwargs)
+        return self
 
     @property
     def required(self) -> tuple[str, ...]:

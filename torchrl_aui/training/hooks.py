@@ -40,6 +40,7 @@ differ from the uninterrupted one.
 from __future__ import annotations
 
 import csv
+import json
 import math
 import time
 from dataclasses import dataclass, field
@@ -52,6 +53,7 @@ from torchrl.data import ReplayBuffer
 from torchrl.trainers import Trainer, TrainerHookBase
 
 from ..analysis import prediction_errors
+from ..keys import GATE_REPLAN
 from ..gates import ReplanGate
 from ..models.train import BootstrapBatches, evaluate, split_holdout
 from ..tasks.base import Preset
@@ -275,6 +277,10 @@ class EpisodeSeeding(RunHook):
 class EpisodeMetrics(RunHook):
     """One row of :data:`METRICS` per iteration, into ``ctx.rows``, the logger, ``metrics.csv`` and the progress bar.
 
+    The row also keeps ``replanned``, which steps of the episode replanned
+    (``"0"``/``"1"`` per step), written to ``decisions.jsonl`` beside
+    ``metrics.csv``.
+
     Ops: ``setup`` (:meth:`start`), ``batch_process`` (:meth:`end_episode`),
     ``post_steps`` (:meth:`record`: the row, logged), ``post_steps_log``
     (:meth:`write`: its final times, the CSV, the progress bar).
@@ -316,6 +322,8 @@ class EpisodeMetrics(RunHook):
         self._steps = batch.numel()
         errors = None if self.ctx.iteration == 0 else prediction_errors(batch)
         self._pred_error = float("nan") if errors is None else float(errors[0].mean())
+        replanned = batch.get(GATE_REPLAN, None)
+        self._replanned = "" if replanned is None else "".join("1" if x else "0" for x in replanned.reshape(-1).tolist())
         return batch
 
     def record(self) -> None:
@@ -331,7 +339,7 @@ class EpisodeMetrics(RunHook):
             "train_time": self._t_log - self._batch_start, "episode_time": self._episode_time,
             **{k: d[k] for k in ("plan_calls", "plan_model_rows", "gate_model_rows", "nonfinite",
                                  "nonfinite_particles", "plan_flops", "gate_flops")},
-            **self.ctx.fit_metrics,
+            **self.ctx.fit_metrics, "replanned": self._replanned,
         }
         self.ctx.rows.append(row)
         self._finish(row)
@@ -345,6 +353,7 @@ class EpisodeMetrics(RunHook):
         self._finish(row)
         if self.out_dir is not None:
             _write_csv(self.out_dir / "metrics.csv", self.ctx.rows)
+            _write_decisions(self.out_dir / "decisions.jsonl", self.ctx.rows)
         pbar = getattr(self.trainer, "_pbar", None)
         if pbar is not None:
             pbar.set_postfix_str(f"it {row['iteration']} reward {row['episode_reward']:.1f} "
@@ -523,7 +532,15 @@ class Checkpointing(RunHook):
 def _write_csv(path: Path, rows: list[dict]) -> None:
     tmp = path.with_suffix(".csv.tmp")
     with open(tmp, "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=list(METRICS))
+        w = csv.DictWriter(f, fieldnames=list(METRICS), extrasaction="ignore")
         w.writeheader()
         w.writerows(rows)
+    tmp.replace(path)
+
+
+def _write_decisions(path: Path, rows: list[dict]) -> None:
+    """``decisions.jsonl``: per iteration, which steps replanned (``"0"``/``"1"`` per step; empty for the random one)."""
+    tmp = path.with_suffix(".jsonl.tmp")
+    tmp.write_text("".join(json.dumps({"iteration": r["iteration"], "replanned": r.get("replanned", "")}) + "\n"
+                           for r in rows))
     tmp.replace(path)

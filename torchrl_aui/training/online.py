@@ -99,7 +99,8 @@ def train(
         episodes: planner episodes after the random one (default
             ``preset.online_episodes``).
         seed: run seed.
-        out_dir: where ``metrics.csv``, the logger's files and the checkpoint go.
+        out_dir: where ``metrics.csv``, ``decisions.jsonl`` (which steps of
+            each episode replanned), the logger's files and the checkpoint go.
         resume: continue from ``out_dir/checkpoint.pt``.
         gate: the replanning gate, a spec for :func:`~torchrl_aui.gates.make_gate`
             (``"baseline"`` = PETS, ``"bicho:beta=8,lookahead=10"``...) or a
@@ -240,14 +241,15 @@ def _user_hook_names(hooks: Sequence[TrainerHookBase], taken) -> dict[str, Train
 
 
 def _restore(checkpointing: Checkpointing, resume: bool, run: dict) -> None:
-    """With ``resume`` and a checkpoint: checks it is of this ``run`` and restores it; else removes ``metrics.csv``."""
+    """With ``resume`` and a checkpoint: checks it is of this ``run`` and restores it; else removes the old records."""
     path = checkpointing.path
     if resume and path.exists():
         ckpt = load_checkpoint(path)
         _check_same_run(path, ckpt, run)
         checkpointing.load_state_dict(ckpt)
-    elif (path.parent / "metrics.csv").exists():
-        (path.parent / "metrics.csv").unlink()
+    else:
+        for name in ("metrics.csv", "decisions.jsonl"):
+            (path.parent / name).unlink(missing_ok=True)
 
 
 def _make_trainer(task: Task, preset: Preset, policy: GatedPlanner, model, optimizer, timer: StepTimer, device,
