@@ -100,6 +100,10 @@ def test_train_runs_every_gate_and_seed(tmp_path, capsys):
     assert sorted(p.name for p in (tmp_path / "two").iterdir()) == ["Baseline", "NSKIP2"]
     assert (tmp_path / "two" / "NSKIP2" / "seed0" / "reward.png").exists()
     assert "NSKIP2 seed 0: best planner episode reward" in capsys.readouterr().out
+    main(["train", "--task", "test_point1d", "--episodes", "2", "--seeds", "0", "--logger", "none",
+          "--gates", "baseline", "spread:budget=0.4", "--out", str(tmp_path / "budget")])
+    ckpt = torch.load(tmp_path / "budget" / "SPREAD@0.4" / "seed0" / "checkpoint.pt", weights_only=False)
+    assert ckpt["run"]["gate"].startswith("Budget(Spread(tau=0.1") and len(ckpt["gate"]["_extra_state"]["history"]) == 1
 
 
 def test_the_example_trainer_is_the_train_command(tmp_path):

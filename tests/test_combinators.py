@@ -134,7 +134,7 @@ def test_budget_holds_the_rate_while_the_scores_shrink_and_keeps_the_early_share
 def test_a_budget_without_the_within_episode_correction_lags_a_learning_model():
     """gain=0 keeps each episode's threshold fixed: with shrinking scores it under-spends every episode."""
     inner = Phased(tau=1.0)
-    gate = Budget(inner, 0.2, gain=0.0, integral=0.0)
+    gate = Budget(inner, 0.2, gain=0.0, trend=0.0)
     rates = []
     for episode in range(8):
         inner.scale = 1.5 ** -episode

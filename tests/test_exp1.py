@@ -199,3 +199,21 @@ def test_episode_jobs_carry_a_device_only_when_it_is_not_the_cpu():
     assert "device" not in cpu[0] and cuda[0]["device"] == "cuda"
     assert "device" not in EPISODE_KEY  # a log written on one device is read back on another
     assert {k: v for k, v in cuda[0].items() if k != "device"} == cpu[0]
+
+
+def test_a_budget_is_burnt_in_once_per_process_and_every_seed_starts_from_the_same_controller(checkpoint, tmp_path):
+    job = {"checkpoint": checkpoint, "spec": "spread:budget=0.3,budget_min_scores=3", "seed": 1, "burn_in": 2}
+    exp1_lib._BURNED.clear()
+    alone = run_episode(job)
+    assert len(exp1_lib._BURNED) == 1 and alone["burn_in"] == 2
+    run_episode({**job, "seed": 0})  # loads the kept controller
+    again = run_episode(job)
+    assert steady([again]) == steady([alone])
+    assert run_episode({"checkpoint": checkpoint, "spec": "nskip:n=2", "seed": 1, "burn_in": 2})["burn_in"] == 0
+    result = run_exp1(checkpoint, ["spread:budget=0.3,budget_min_scores=3"], [0], out=tmp_path, burn_in=1,
+                      plots=False)
+    assert result.records[0]["burn_in"] == 1
+    with pytest.raises(ValueError, match="burnt in for \\[1\\] episodes, not 2"):
+        run_exp1(checkpoint, ["spread:budget=0.3,budget_min_scores=3"], [0, 1], out=tmp_path, burn_in=2)
+    with pytest.raises(ValueError, match="burn_in must be an integer >= 0"):
+        run_episode({**job, "burn_in": -1})

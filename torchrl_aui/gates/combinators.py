@@ -316,10 +316,12 @@ class Budget(GateWrapper):
       of a constant target: a swing-up that took 40 % of the replans keeps
       them, rather than the rate being evened out over the episode, and a
       model whose scores moved since the last episode is followed within
-      this one. ``drift`` carries the part of the correction that persisted:
-      after each episode it moves by ``integral`` times the episode's mean
-      of ``u - drift``, so that a model whose scores shrink every episode (a
-      learning one) is met at the start of the next.
+      this one. ``drift`` is the trend of the scores: after each episode it
+      moves by ``trend`` times the gap between itself and ``log`` of the
+      ratio of the new ``theta`` to the last, so that a model whose scores
+      shrink every episode (a learning one) is met at the start of the
+      next. On a model that does not change, ``theta`` settles where it
+      replans ``rate`` of its own episode's steps, and ``drift`` near 0.
 
     The correction is bounded to ``exp(±8)`` and applies to positive
     thresholds (the scores of every gate here are ``>= 0``). In the first
@@ -348,8 +350,8 @@ class Budget(GateWrapper):
         gain: gain of the within-episode correction, ``>= 0`` (0: one
             threshold per episode): a row one replan ahead of its profile
             raises its threshold by a factor ``exp(gain / (rate * T))``.
-        integral: the share of an episode's mean correction carried into
-            ``drift``, ``>= 0``.
+        trend: the weight of the last episode in ``drift``, in ``[0, 1]``
+            (0: no trend).
         min_scores: the fewest scores a threshold is read from.
 
     Examples:
@@ -368,7 +370,7 @@ class Budget(GateWrapper):
     """
 
     def __init__(self, gate: ReplanGate, rate: float, *, memory: int = 1, gain: float = GAIN,
-                 integral: float = 0.5, min_scores: int = 10):
+                 trend: float = 0.5, min_scores: int = 10):
         super().__init__(gate)
         rate = float(rate)
         if not 0.0 < rate <= 1.0:
@@ -377,7 +379,9 @@ class Budget(GateWrapper):
             if check_optional_count(name, value, "Budget") is None:
                 raise ValueError(f"Budget: {name} must be an integer >= 1, got None")
         self.gain = _nonnegative("gain", gain)
-        self.integral = _nonnegative("integral", integral)
+        self.trend = float(trend)
+        if not 0.0 <= self.trend <= 1.0:
+            raise ValueError(f"Budget: trend must be in [0, 1], got {trend}")
         self.rate, self.memory, self.min_scores = rate, int(memory), int(min_scores)
         self.drift = 0.0
         self.history: list[dict] = []
@@ -418,10 +422,7 @@ class Budget(GateWrapper):
             spent = td.get(self._keys["episode_replans"]).reshape(-1).to("cpu", torch.float64)
             budget = self.rate * ref.length
             u = self.drift + self.gain * (spent - budget * ref.share_before(steps)) / budget
-            u = u.clamp(-MAX_LOG_STEP, MAX_LOG_STEP)
-            self._open.corrections += float(u.sum())
-            self._open.corrected += u.numel()
-            theta = torch.where(theta > 0, theta * u.exp(), theta)
+            theta = torch.where(theta > 0, theta * u.clamp(-MAX_LOG_STEP, MAX_LOG_STEP).exp(), theta)
         theta = theta.to(score)
         return (score < theta) if self.strict else (score <= theta), score
 
@@ -461,12 +462,15 @@ class Budget(GateWrapper):
             self._open = _Episode()
             return
         episode = self._open.packed()
+        old = self.theta
         self.history.append({"rate": episode["replans"] / episode["steps"], "steps": episode["steps"],
-                             "theta": self.theta, "drift": self.drift})
-        if episode["corrected"]:
-            self.drift += self.integral * (episode["corrections"] / episode["corrected"] - self.drift)
+                             "theta": old, "drift": self.drift})
         self._past = (self._past + [episode])[-self.memory:]
         self._open, self._ref = _Episode(), None
+        new = self.theta
+        if old is not None and new is not None and old > 0 and new > 0:
+            step = min(max(math.log(new / old), -MAX_LOG_STEP), MAX_LOG_STEP)
+            self.drift += self.trend * (step - self.drift)
 
     def get_extra_state(self) -> dict:
         return {"drift": self.drift, "history": list(self.history), "past": list(self._past),
@@ -479,7 +483,7 @@ class Budget(GateWrapper):
         self._open, self._ref = _Episode.from_packed(state["open"]), None
 
     def extra_repr(self) -> str:
-        return f"rate={self.rate}, memory={self.memory}, gain={self.gain}, integral={self.integral}"
+        return f"rate={self.rate}, memory={self.memory}, gain={self.gain}, trend={self.trend}"
 
 
 def _nonnegative(name: str, value: float) -> float:
@@ -503,8 +507,7 @@ class _Episode:
 
     def __init__(self):
         self.scores: list[torch.Tensor] = []
-        self.forced = self.steps = self.replans = self.calls = self.corrected = 0
-        self.corrections = 0.0
+        self.forced = self.steps = self.replans = self.calls = 0
         self.by_step = torch.zeros(0, dtype=torch.float64)
         self.rows = torch.zeros(0, dtype=torch.float64)
 
@@ -526,15 +529,14 @@ class _Episode:
     def packed(self) -> dict:
         scores = torch.cat(self.scores) if self.scores else torch.zeros(0, dtype=torch.float64)
         return {"scores": scores, "forced": self.forced, "steps": self.steps, "replans": self.replans,
-                "calls": self.calls, "corrections": self.corrections, "corrected": self.corrected,
-                "by_step": self.by_step.clone(), "rows": self.rows.clone()}
+                "calls": self.calls, "by_step": self.by_step.clone(), "rows": self.rows.clone()}
 
     @classmethod
     def from_packed(cls, packed: dict) -> "_Episode":
         episode = cls()
         episode.scores = [packed["scores"]]
         episode.forced, episode.steps, episode.replans = packed["forced"], packed["steps"], packed["replans"]
-        episode.calls, episode.corrections, episode.corrected = packed["calls"], packed["corrections"], packed["corrected"]
+        episode.calls = packed["calls"]
         episode.by_step, episode.rows = packed["by_step"].clone(), packed["rows"].clone()
         return episode
 

@@ -12,7 +12,7 @@ Every gate also takes the parameters of the combinators
 (:mod:`~torchrl_aui.gates.combinators`): ``max_age=k``
 (:class:`~torchrl_aui.gates.MaxAge`), ``warmup=transitions``
 (:class:`~torchrl_aui.gates.Warmup`) and ``budget=rate`` with its options
-``budget_memory``, ``budget_gain``, ``budget_integral`` and ``budget_min_scores`` (:class:`~torchrl_aui.gates.Budget`;
+``budget_memory``, ``budget_gain``, ``budget_trend`` and ``budget_min_scores`` (:class:`~torchrl_aui.gates.Budget`;
 the gate's threshold is then only where it starts, and may be left out:
 ``spread:budget=0.15``). They wrap in that order, the budget outermost.
 """
@@ -147,7 +147,7 @@ def make_gate(spec: str | tuple[str, dict], **overrides) -> ReplanGate:
         raise type(err)(f"gate spec {text!r}: {err}") from err
 
 
-COMBINATOR_PARAMS = ("max_age", "warmup", "budget", "budget_memory", "budget_gain", "budget_integral",
+COMBINATOR_PARAMS = ("max_age", "warmup", "budget", "budget_memory", "budget_gain", "budget_trend",
                      "budget_min_scores")
 """Spec parameters every gate takes: they wrap it in a combinator (:func:`make_gate`)."""
 
