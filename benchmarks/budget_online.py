@@ -30,8 +30,11 @@ task's rows of ``--csv``:
 * ``early_rate``, ``late_rate``: the rate before and from step ``--split``
   after the burn-in.
 
-Writes ``table.md`` and ``budget_online.png`` (rate and reward by episode)
-to ``--out``.
+Writes ``table.md``, ``budget_online.png`` (rate and reward by episode) and
+``provenance.json`` (this machine's CPU and package versions) to ``--out``;
+with ``--keep-runs``, a copy of every reported run's ``metrics.csv``,
+``decisions.jsonl`` and ``config.json`` under ``--out/runs``, from which the
+command reruns (``--runs <out>/runs``).
 """
 from __future__ import annotations
 
@@ -40,11 +43,13 @@ import csv
 import json
 import math
 import re
+import shutil
 from pathlib import Path
 
 import numpy as np
 
 from torchrl_aui.analysis import paired_episodes, relative_reward
+from torchrl_aui.io import provenance
 
 COLUMNS = ("task", "method", "target_rate", "seeds", "replan_rate", "rate_err_max", "reward_ratio", "diff_vs_nskip",
            "diff_ci_low", "diff_ci_high", "flops_ratio", "seed_ci_low", "seed_ci_high", "wall_ratio", "early_rate",
@@ -79,13 +84,15 @@ def read_method(folder: Path) -> dict[int, dict]:
     return out
 
 
-def read_methods(roots: list[Path]) -> dict[str, dict[int, dict]]:
+def read_methods(roots: list[Path]) -> tuple[dict[str, dict[int, dict]], dict[str, Path]]:
+    """Every method's runs by label, and the folder each was read from."""
     methods: dict[str, dict[int, dict]] = {}
+    folders: dict[str, Path] = {}
     for root in roots:
         for folder in sorted(p for p in root.iterdir() if p.is_dir()):
             if folder.name not in methods and any(folder.glob("seed*/metrics.csv")):
-                methods[folder.name] = read_method(folder)
-    return methods
+                methods[folder.name], folders[folder.name] = read_method(folder), folder
+    return methods, folders
 
 
 def _seed_interval(values: list[float]) -> tuple[float, float]:
@@ -195,12 +202,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--split", type=int, default=30, help="the step that splits the early and late rate")
     p.add_argument("--out", required=True, help="folder of table.md and budget_online.png")
     p.add_argument("--csv", default=None, help="the CSV whose rows of --task are replaced")
+    p.add_argument("--keep-runs", action="store_true", help="copy the reported runs' records to --out/runs")
     return p
 
 
 def main(argv=None) -> list[dict]:
     args = build_parser().parse_args(argv)
-    methods = read_methods([Path(r) for r in args.runs])
+    methods, folders = read_methods([Path(r) for r in args.runs])
     if "Baseline" not in methods:
         raise SystemExit(f"no Baseline (PETS) runs in {args.runs}")
     episodes = args.episodes or min(len(m["rows"]) for m in methods["Baseline"].values()) - 1
@@ -213,6 +221,17 @@ def main(argv=None) -> list[dict]:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "table.md").write_text(markdown(rows, episodes, args.split))
+    (out / "provenance.json").write_text(json.dumps(provenance(), indent=2) + "\n")
+    if args.keep_runs:
+        for label in dict.fromkeys([*labels, "Baseline"]):
+            for run in sorted(folders[label].glob("seed*")):
+                target = out / "runs" / label / run.name
+                if target.resolve() == run.resolve():
+                    continue
+                target.mkdir(parents=True, exist_ok=True)
+                for name in ("metrics.csv", "decisions.jsonl", "config.json"):
+                    if (run / name).exists():
+                        shutil.copyfile(run / name, target / name)
     plot(methods, labels, episodes, out / "budget_online.png", f"{args.task}: {episodes} planner episodes")
     if args.csv:
         path = Path(args.csv)

@@ -379,7 +379,7 @@ def test_budget_online_compares_budgets_with_nskip_and_pets(tmp_path, capsys):
     path = tmp_path / "budget_online.csv"
     path.write_text("task,method\nother_task,KEPT\n")
     rows = bench.main(["--runs", str(tmp_path / "runs"), "--task", "test_point1d", "--out", str(tmp_path / "out"),
-                       "--csv", str(path), "--burn-in", "1", "--split", "10"])
+                       "--csv", str(path), "--burn-in", "1", "--split", "10", "--keep-runs"])
     by = {r["method"]: r for r in rows}
     assert set(by) == {"Baseline", "NSKIP2", "SPREAD@0.34,min_scores=3"}
     assert by["Baseline"]["reward_ratio"] == 1.0 and by["Baseline"]["flops_ratio"] == 1.0
@@ -392,4 +392,7 @@ def test_budget_online_compares_budgets_with_nskip_and_pets(tmp_path, capsys):
     assert [r["method"] for r in written] == ["KEPT", "Baseline", "NSKIP2", "SPREAD@0.34,min_scores=3"]
     assert list(written[1]) == list(bench.COLUMNS)
     assert (tmp_path / "out" / "budget_online.png").stat().st_size > 0
+    assert json.loads((tmp_path / "out" / "provenance.json").read_text())["packages"]["torch"]
+    kept = tmp_path / "out" / "runs" / "NSKIP2" / "seed1"
+    assert (kept / "metrics.csv").exists() and (kept / "decisions.jsonl").exists()
     assert "| SPREAD@0.34,min_scores=3 | 0.34 | 2 |" in capsys.readouterr().out

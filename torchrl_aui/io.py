@@ -13,6 +13,8 @@
   log: every record is appended as one whole line and flushed to disk, and
   the reader drops (and cuts off) a half-written last line left by a crash
   mid-write, so that resuming the sweep works.
+* :func:`provenance` says where a result was made (Python, the CPU and the
+  versions of the packages that decide the numbers), to be written beside it.
 """
 from __future__ import annotations
 
@@ -26,7 +28,9 @@ from typing import Any, Iterable
 
 import torch
 
-__all__ = ["LoadError", "load_file", "save_file", "read_json", "read_jsonl", "append_jsonl"]
+__all__ = ["LoadError", "load_file", "save_file", "read_json", "read_jsonl", "append_jsonl", "provenance"]
+
+PROVENANCE_PACKAGES = ("torchrl_aui", "torch", "torchrl", "tensordict", "numpy", "mujoco", "gymnasium", "dm_control")
 
 
 class LoadError(RuntimeError):
@@ -196,3 +200,34 @@ def append_jsonl(path: str | os.PathLike, record: Any) -> None:
         f.write(line)
         f.flush()
         os.fsync(f.fileno())
+
+
+def provenance() -> dict[str, Any]:
+    """Where a result is made: ``python``, ``platform``, ``cpu`` (its model name), ``torch_threads`` and ``packages``.
+
+    ``packages`` maps each of :data:`PROVENANCE_PACKAGES` to its installed
+    version (``None`` if absent). Floating-point results repeat exactly only
+    on the same CPU and versions, so every committed result should carry it.
+
+    Examples:
+        >>> info = provenance()
+        >>> sorted(info) == ["cpu", "packages", "platform", "python", "torch_threads"]
+        True
+    """
+    import platform
+    from importlib import metadata
+
+    cpu = platform.processor() or platform.machine()
+    try:
+        with open("/proc/cpuinfo") as f:
+            cpu = next((line.split(":", 1)[1].strip() for line in f if line.startswith("model name")), cpu)
+    except OSError:
+        pass
+    packages = {}
+    for name in PROVENANCE_PACKAGES:
+        try:
+            packages[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            packages[name] = None
+    return {"python": platform.python_version(), "platform": platform.platform(), "cpu": cpu,
+            "torch_threads": torch.get_num_threads(), "packages": packages}

@@ -27,6 +27,7 @@ from ..factory import make_model, make_planner
 from ..gated import GatedPlanner
 from ..gates import ReplanGate, make_gate
 from ..gates.registry import describe_gate
+from ..io import provenance
 from ..models.train import EnsembleNLLLoss
 from ..planners.cem import CEMPlanner
 from ..tasks.base import Preset, Task, check_task_horizon, get_task, make_env
@@ -171,7 +172,8 @@ def train(
         hook.register(trainer, name)
     (out_dir / "config.json").write_text(json.dumps(
         {"task": task.name, "preset": record["preset"], "seed": seed, "episodes": episodes,
-         "gate": run["gate"], "device": run["device"], "overrides": record["overrides"]}, indent=2))
+         "gate": run["gate"], "device": run["device"], "overrides": record["overrides"],
+         "provenance": provenance()}, indent=2))
     try:
         trainer.train()
     finally:
