@@ -27,6 +27,18 @@ def kill_on_seed(job: dict) -> dict:
     return record_call(job)
 
 
+def kill_once_on_seed(job: dict) -> dict:
+    """:func:`record_call`, but the first process to run seed :data:`KILL_SEED` is killed (SIGKILL) mid-job.
+
+    A marker file beside ``job["calls"]`` remembers the kill, so the job's retry completes.
+    """
+    marker = Path(job["calls"]).with_suffix(".killed")
+    if job["seed"] == KILL_SEED and not marker.exists():
+        marker.write_text(str(os.getpid()))
+        os.kill(os.getpid(), signal.SIGKILL)
+    return record_call(job)
+
+
 def fail_on_seed(job: dict) -> dict:
     """:func:`record_call`, but raises on seed :data:`KILL_SEED`."""
     if job["seed"] == KILL_SEED:

@@ -15,7 +15,7 @@ from torchrl_aui.experiments import (CalibrationTable, Exp2Report, calibrate_gat
                                      read_calibration, run_exp2)
 from torchrl_aui.gated import GatedPlanner
 from torchrl_aui.gates import GATES, make_gate
-from torchrl_aui.io import read_jsonl
+from torchrl_aui.io import LoadError, read_jsonl
 from torchrl_aui.tasks import make_env
 from torchrl_aui.factory import make_planner
 from torchrl_aui.training import load_pretrained
@@ -203,6 +203,19 @@ def test_exp2_report_names_the_missing_runs(exp2_runs, tmp_path, examples):
     with pytest.raises(SystemExit, match="exp2_report: incomplete runs: Baseline seed 1"):
         load_script("examples", "exp2_report").main(["--runs", str(out)])
     assert not (out / "report").exists()
+
+
+def test_report_names_a_bad_metrics_file(exp2_runs, tmp_path):
+    out = tmp_path / "runs"
+    shutil.copytree(exp2_runs.out, out)
+    path = out / "NSKIP2" / "seed0" / "metrics.csv"
+    lines = path.read_text().splitlines()
+    path.write_text("\n".join([lines[0], lines[1].replace(lines[1].split(",")[1], "oops", 1), *lines[2:]]) + "\n")
+    with pytest.raises(LoadError, match=r"NSKIP2/seed0/metrics.csv, line 2: column 'episode_reward' is not a number"):
+        exp2_report(out)
+    path.write_text("iteration,episode_reward\n0,1.0\n")
+    with pytest.raises(LoadError, match=r"metrics.csv: no column \['steps'"):
+        exp2_report(out)
 
 
 def test_run_exp2_refuses_bad_input(exp2_runs, tmp_path):

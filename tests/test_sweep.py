@@ -16,7 +16,7 @@ import sweep_jobs
 
 from torchrl_aui.experiments import KEY_FIELD, JobError, SweepRunner, example_job, job_key, run_sweep
 from torchrl_aui.experiments.sweep import _start_ray
-from torchrl_aui.io import read_jsonl
+from torchrl_aui.io import LoadError, read_jsonl
 
 TESTS = str(Path(__file__).resolve().parent)
 KEY = ("setting", "seed")
@@ -122,6 +122,46 @@ def test_failing_job_in_a_worker_process_drains_the_pool(tmp_path):
     assert called(calls) == Counter({("a", seed): 1 for seed in range(4)})
 
 
+def test_a_killed_local_worker_has_its_job_run_again_and_every_other_job_recorded_once(tmp_path):
+    calls, log = tmp_path / "calls.txt", tmp_path / "sweep.jsonl"
+    jobs = make_jobs(calls, settings=("a",), seeds=range(6))
+    results = run_sweep(sweep_jobs.kill_once_on_seed, jobs, log, key=KEY, workers=2)
+    assert (tmp_path / "calls.killed").exists()  # a worker did die in the middle of seed 2
+    assert results == expected(jobs)
+    assert logged(log) == Counter({job_key(job, KEY): 1 for job in jobs})
+    assert called(calls)[("a", sweep_jobs.KILL_SEED)] == 1  # the killed attempt never got to record
+
+
+def test_a_job_that_kills_its_worker_twice_fails_by_its_key_and_a_rerun_runs_only_it(tmp_path):
+    calls, log = tmp_path / "calls.txt", tmp_path / "sweep.jsonl"
+    jobs = make_jobs(calls, settings=("a",), seeds=range(4))
+    with pytest.raises(JobError, match=r'job \{"seed":\d,"setting":"a"\} failed: a worker process died'):
+        run_sweep(sweep_jobs.kill_on_seed, jobs, log, key=KEY, workers=2)  # seed 2, or one in flight beside it
+    done = {r["seed"] for r in read_jsonl(log)}
+    assert sweep_jobs.KILL_SEED not in done and {0, 1} <= done
+    before = called(calls)
+    assert run_sweep(sweep_jobs.record_call, jobs, log, key=KEY) == expected(jobs)
+    assert called(calls) - before == Counter({("a", seed): 1 for seed in range(4) if seed not in done})
+    assert logged(log) == Counter({job_key(job, KEY): 1 for job in jobs})
+
+
+def test_a_killed_ray_worker_has_its_task_retried(tmp_path, monkeypatch):
+    ray = pytest.importorskip("ray")
+    if ray.is_initialized():
+        pytest.skip("a Ray instance is already running in this process")
+    monkeypatch.setenv("PYTHONPATH", os.pathsep.join(filter(None, [TESTS, os.environ.get("PYTHONPATH")])))
+    calls, log = tmp_path / "calls.txt", tmp_path / "ray.jsonl"
+    jobs = make_jobs(calls, settings=("a",), seeds=range(4))
+    try:
+        results = run_sweep(sweep_jobs.kill_once_on_seed, jobs, log, key=KEY, backend="ray", workers=2,
+                            ray_init={"logging_level": "ERROR", "log_to_driver": False})
+    finally:
+        ray.shutdown()
+    assert (tmp_path / "calls.killed").exists()
+    assert results == expected(jobs)
+    assert logged(log) == Counter({job_key(job, KEY): 1 for job in jobs})
+
+
 def test_ray_backend_gives_the_local_results(tmp_path, monkeypatch):
     ray = pytest.importorskip("ray")
     if ray.is_initialized():
@@ -184,25 +224,55 @@ def test_bad_functions_and_results_are_named(tmp_path):
     assert read_jsonl(log) == []
 
 
-def test_log_records_without_a_key_do_not_count(tmp_path):
+def test_a_log_record_without_a_key_is_an_error_naming_its_line(tmp_path):
     log = tmp_path / "sweep.jsonl"
     log.write_text(json.dumps({"setting": "a", "seed": 0, "value": 1.0}) + "\n")
-    with pytest.warns(UserWarning, match="1 record.* without a 'job_key' field"):
-        results = run_sweep(example_job, [{"setting": "a", "seed": 0}], log)
-    assert results == [{KEY_FIELD: '{"seed":0,"setting":"a"}', **example_job({"setting": "a", "seed": 0})}]
-    assert len(read_jsonl(log)) == 2
+    with pytest.raises(LoadError, match=r"sweep\.jsonl, line 1: the record has no 'job_key'"):
+        run_sweep(example_job, [{"setting": "a", "seed": 0}], log)
 
 
 def test_log_records_without_a_key_count_by_their_key_fields(tmp_path):
     log = tmp_path / "sweep.jsonl"
     old = {"setting": "a", "seed": 0, "value": 1.0}  # written before the experiment used the runner
-    log.write_text(json.dumps(old) + "\n" + json.dumps({"other": 1}) + "\n")
+    log.write_text(json.dumps(old) + "\n")
     jobs = [{"setting": "a", "seed": s} for s in (0, 1)]
-    with pytest.warns(UserWarning, match="1 record.* without a 'job_key' field"):  # only {"other": 1}
-        results = run_sweep(example_job, jobs, log, key=KEY)
+    results = run_sweep(example_job, jobs, log, key=KEY)
     assert results[0] == {KEY_FIELD: '{"seed":0,"setting":"a"}', **old}
     assert results[1] == {KEY_FIELD: '{"seed":1,"setting":"a"}', **example_job(jobs[1])}
-    assert len(read_jsonl(log)) == 3
+    assert len(read_jsonl(log)) == 2
+    with open(log, "a") as f:
+        f.write(json.dumps({"other": 1}) + "\n")
+    with pytest.raises(LoadError, match=r"line 3: the record has no 'job_key' nor the key fields"):
+        run_sweep(example_job, jobs, log, key=KEY)
+
+
+@pytest.mark.parametrize("line, match", [
+    ("[1, 2, 3]", "line 2: a record is a JSON object, got list"),
+    ('{"job_key": 3, "seed": 1, "value": 0.5}', "line 2: 'job_key' must be a string, got int"),
+    ('{"job_key": "{\\"seed\\":1,\\"gate\\":\\"x\\"}", "seed": 1, "value": 0.5}', "line 2: unknown job key"),
+    ('{"job_key": "{\\"seed\\":1,\\"setting\\":\\"a\\"}", "seed": "1", "value": 0.5}',
+     "line 2: field 'seed' must be int, got str"),
+    ('{"job_key": "{\\"seed\\":1,\\"setting\\":\\"a\\"}", "seed": 1}', "line 2: the record lacks its field 'value'"),
+])
+def test_every_record_read_back_is_checked(tmp_path, line, match):
+    log = tmp_path / "sweep.jsonl"
+    jobs = [{"setting": "a", "seed": s} for s in (0, 1)]
+    run_sweep(example_job, jobs[:1], log, key=KEY)
+    with open(log, "a") as f:
+        f.write(line + "\n")
+    with pytest.raises(LoadError, match=match):
+        SweepRunner().run(example_job, jobs, log, key=KEY, schema={"seed": int, "value": float})
+
+
+def test_a_half_written_last_line_is_skipped_and_its_job_written_again(tmp_path):
+    log = tmp_path / "sweep.jsonl"
+    jobs = [{"setting": "a", "seed": s} for s in (0, 1)]
+    run_sweep(example_job, jobs, log, key=KEY)
+    data = log.read_bytes()
+    log.write_bytes(data[: len(data) - 10])  # a crash in the middle of the last record
+    with pytest.warns(UserWarning, match="incomplete"):
+        results = SweepRunner().run(example_job, jobs, log, key=KEY, schema={"seed": int, "value": float})
+    assert [r["seed"] for r in results] == [0, 1] and len(read_jsonl(log)) == 2
 
 
 @pytest.mark.parametrize("workers", [1, 2])

@@ -13,6 +13,8 @@
   log: every record is appended as one whole line and flushed to disk, and
   the reader drops (and cuts off) a half-written last line left by a crash
   mid-write, so that resuming the sweep works.
+* :class:`FolderLock` keeps a second process out of a folder that one is
+  writing (an advisory ``fcntl`` lock on ``<folder>/.torchrl_aui.lock``).
 * :func:`provenance` says where a result was made (Python, the CPU and the
   versions of the packages that decide the numbers), to be written beside it.
 """
@@ -24,17 +26,25 @@ import re
 import tempfile
 import warnings
 from pathlib import Path
-from typing import Any, Iterable
+from typing import Any, Callable, Iterable, Mapping
 
 import torch
 
-__all__ = ["LoadError", "load_file", "save_file", "read_json", "read_jsonl", "append_jsonl", "provenance"]
+__all__ = ["LoadError", "FolderLockedError", "FolderLock", "load_file", "save_file", "read_json", "read_jsonl",
+           "append_jsonl", "provenance", "NUMBER"]
+
+NUMBER = (int, float)
+"""A schema type of :func:`read_jsonl`: an integer or a float (not a bool)."""
 
 PROVENANCE_PACKAGES = ("torchrl_aui", "torch", "torchrl", "tensordict", "numpy", "mujoco", "gymnasium", "dm_control")
 
 
 class LoadError(RuntimeError):
     """A file the library reads is missing, unreadable, corrupt or holds unsafe content."""
+
+
+class FolderLockedError(RuntimeError):
+    """Another live process holds the folder's lock; the message names the folder and the holder."""
 
 
 _ANSI = re.compile(r"\x1b\[[0-9;]*m")
@@ -140,7 +150,8 @@ def read_json(path: str | os.PathLike, *, what: str = "file", default: Any = Non
         raise LoadError(f"{what} {path} is not JSON ({err})") from None
 
 
-def read_jsonl(path: str | os.PathLike, *, what: str = "log", repair: bool = True) -> list:
+def read_jsonl(path: str | os.PathLike, *, what: str = "log", repair: bool = True,
+               schema: Mapping[str, type | tuple] | None = None, check: Callable[[dict], None] | None = None) -> list:
     """The records of a one-JSON-value-per-line log (``[]`` when there is no file).
 
     A last line without its newline that does not parse is what a crash in
@@ -148,10 +159,24 @@ def read_jsonl(path: str | os.PathLike, *, what: str = "log", repair: bool = Tru
     and, with ``repair``, cut off the file so that the next append starts on
     a fresh line. Blank lines are skipped.
 
+    With ``schema`` (``{field: type or tuple of types}``, :data:`NUMBER` for
+    a number) every record must be a JSON object holding those fields with
+    those types (``None`` allowed where the types include ``type(None)``);
+    ``check(record)`` may raise ``ValueError`` for what a schema cannot say.
+
     Raises:
         LoadError: a complete line (one that ends with a newline, or the last
-            one when it parses) is not valid JSON; the message names the file
-            and the line.
+            one when it parses) is not valid JSON, or a record breaks the
+            schema or ``check``; the message names the file and the line.
+
+    Examples:
+        >>> import tempfile, pathlib
+        >>> path = pathlib.Path(tempfile.mkdtemp()) / "episodes.jsonl"
+        >>> _ = path.write_text('{"seed": 0, "reward": 1.5}\\n[1, 2, 3]\\n')
+        >>> read_jsonl(path, what="episode log", schema={"seed": int, "reward": NUMBER})
+        Traceback (most recent call last):
+        ...
+        torchrl_aui.io.LoadError: episode log ..., line 2: a record is a JSON object, got list [1, 2, 3]
     """
     path = Path(path)
     if not path.exists():
@@ -167,12 +192,14 @@ def read_jsonl(path: str | os.PathLike, *, what: str = "log", repair: bool = Tru
         if not line.strip():
             continue
         try:
-            records.append(json.loads(line.decode("utf-8")))
+            record = json.loads(line.decode("utf-8"))
         except (UnicodeDecodeError, json.JSONDecodeError) as err:
             raise LoadError(f"{what} {path}, line {number}: not a JSON record ({err})") from None
+        records.append(_checked(record, schema, check, f"{what} {path}, line {number}"))
     if tail.strip():
         try:
-            records.append(json.loads(tail.decode("utf-8")))
+            record = json.loads(tail.decode("utf-8"))
+            records.append(_checked(record, schema, check, f"{what} {path}, line {len(lines) + 1}"))
         except (UnicodeDecodeError, json.JSONDecodeError):
             keep = len(data) - len(tail)
             action = "cut off" if repair else "ignored"
@@ -181,6 +208,30 @@ def read_jsonl(path: str | os.PathLike, *, what: str = "log", repair: bool = Tru
             if repair:
                 os.truncate(path, keep)
     return records
+
+
+def _checked(record: Any, schema: Mapping[str, type | tuple] | None, check: Callable[[dict], None] | None,
+             where: str) -> Any:
+    """``record``, or a :class:`LoadError` at ``where`` if it breaks ``schema`` or ``check``."""
+    if schema is None and check is None:
+        return record
+    if not isinstance(record, dict):
+        text = json.dumps(record)
+        raise LoadError(f"{where}: a record is a JSON object, got {type(record).__name__} "
+                        f"{text[:60] + '...' if len(text) > 60 else text}")
+    for field, types in (schema or {}).items():
+        if field not in record:
+            raise LoadError(f"{where}: the record lacks its field {field!r} (it has {sorted(record)})")
+        value, types = record[field], types if isinstance(types, tuple) else (types,)
+        if (isinstance(value, bool) and bool not in types) or not isinstance(value, types):
+            names = " or ".join("null" if t is type(None) else t.__name__ for t in types)
+            raise LoadError(f"{where}: field {field!r} must be {names}, got {type(value).__name__} {value!r}")
+    if check is not None:
+        try:
+            check(record)
+        except ValueError as err:
+            raise LoadError(f"{where}: {err}") from None
+    return record
 
 
 def append_jsonl(path: str | os.PathLike, record: Any) -> None:
@@ -231,3 +282,147 @@ def provenance() -> dict[str, Any]:
             packages[name] = None
     return {"python": platform.python_version(), "platform": platform.platform(), "cpu": cpu,
             "torch_threads": torch.get_num_threads(), "packages": packages}
+
+
+LOCK_NAME = ".torchrl_aui.lock"
+"""The lock file of a folder that a command writes (:class:`FolderLock`)."""
+
+
+class FolderLock:
+    """Holds a folder for one process: a second process that asks for it is refused at once.
+
+    ``acquire()`` (or ``with FolderLock(folder, "train"):``) creates the
+    folder, takes an exclusive, non-blocking ``fcntl.flock`` on
+    ``<folder>/.torchrl_aui.lock`` and writes the holder into it: pid, host,
+    command, start time and a unique ``run_id``. The kernel releases the lock
+    when its process dies, however it dies, so a lock left by a dead process
+    is simply taken over, with a warning naming the holder it replaces.
+
+    On a shared filesystem ``flock`` may not hold (NFS emulates it with POSIX
+    locks only where the server supports them). :meth:`check`, which the
+    commands call before each write of their records, is the second guard:
+    it raises if the lock file no longer names this holder's ``run_id``, the
+    trace a second process leaves when its lock was wrongly granted. And a
+    lock file naming a live process of this host other than this one is
+    refused even when ``flock`` grants the lock.
+
+    Args:
+        folder: the folder to hold.
+        command: what holds it, for the messages (``"train"``, ``"exp1"``).
+
+    Raises:
+        FolderLockedError: (``acquire``, ``check``) another live process holds the folder.
+
+    Examples:
+        >>> import tempfile
+        >>> folder = tempfile.mkdtemp()
+        >>> with FolderLock(folder, "train"):
+        ...     FolderLock(folder, "exp1").acquire()  # doctest: +ELLIPSIS
+        Traceback (most recent call last):
+        ...
+        torchrl_aui.io.FolderLockedError: ... is in use by train (pid ..., host ...); ...
+    """
+
+    def __init__(self, folder: str | os.PathLike, command: str):
+        self.folder, self.command = Path(folder), command
+        self.path = self.folder / LOCK_NAME
+        self.run_id: str | None = None
+        self._fd: int | None = None
+
+    def acquire(self) -> "FolderLock":
+        import fcntl
+        import socket
+        import time
+        import uuid
+
+        self.folder.mkdir(parents=True, exist_ok=True)
+        fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            holder = _holder(fd)
+            os.close(fd)
+            raise FolderLockedError(self._refusal(holder)) from None
+        old = _holder(fd)
+        if old and old.get("host") == socket.gethostname() and old.get("pid") != os.getpid() \
+                and _alive(old.get("pid")):
+            os.close(fd)
+            raise FolderLockedError(self._refusal(old) + " (its lock file names a live process although the "
+                                    "lock was granted: this filesystem may not support locks)")
+        if old:
+            warnings.warn(f"{self.folder}: took over the lock of {old.get('command')} (pid {old.get('pid')}, "
+                          f"host {old.get('host')}, since {old.get('started')}), which is no longer running",
+                          stacklevel=2)
+        self.run_id = uuid.uuid4().hex
+        holder = {"pid": os.getpid(), "host": socket.gethostname(), "command": self.command,
+                  "started": time.strftime("%Y-%m-%d %H:%M:%S"), "run_id": self.run_id}
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, json.dumps(holder).encode(), 0)
+        os.fsync(fd)
+        self._fd = fd
+        return self
+
+    def check(self) -> None:
+        """Raises :class:`FolderLockedError` unless the lock file still names this holder."""
+        if self._fd is None:
+            return
+        try:
+            holder = json.loads(self.path.read_text() or "{}")
+        except (OSError, json.JSONDecodeError):
+            holder = {}
+        if holder.get("run_id") != self.run_id:
+            raise FolderLockedError(f"{self.folder} was taken by another process while this {self.command} "
+                                    f"wrote it: {self._who(holder)}; stop one of them (the filesystem does "
+                                    f"not keep its locks)")
+
+    def release(self) -> None:
+        """Empties the lock file and releases the lock (the file stays, so that no other process loses its lock)."""
+        import fcntl
+
+        if self._fd is None:
+            return
+        try:
+            os.ftruncate(self._fd, 0)
+            fcntl.flock(self._fd, fcntl.LOCK_UN)
+        finally:
+            os.close(self._fd)
+            self._fd = None
+
+    def __enter__(self) -> "FolderLock":
+        return self.acquire()
+
+    def __exit__(self, *exc) -> None:
+        self.release()
+
+    def _refusal(self, holder: dict) -> str:
+        return (f"{self.folder} is in use by {self._who(holder)}; wait for it to finish, stop it, or write to "
+                f"another folder")
+
+    @staticmethod
+    def _who(holder: dict) -> str:
+        if not holder:
+            return "another process"
+        return (f"{holder.get('command')} (pid {holder.get('pid')}, host {holder.get('host')}, "
+                f"since {holder.get('started')})")
+
+
+def _holder(fd: int) -> dict:
+    """The holder a lock file records (``{}`` if it records none)."""
+    try:
+        text = os.pread(fd, 4096, 0).decode()
+        holder = json.loads(text) if text.strip() else {}
+        return holder if isinstance(holder, dict) else {}
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError):
+        return {}
+
+
+def _alive(pid) -> bool:
+    if not isinstance(pid, int) or pid <= 0:
+        return False
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True

@@ -26,7 +26,7 @@ from torchrl.envs import EnvBase
 from ..factory import make_planner
 from ..gated import GatedPlanner
 from ..gates import GATES, ReplanGate, gate_label, make_gate, parse_gate_spec, pooled_threshold, threshold_for_rate
-from ..io import read_jsonl
+from ..io import NUMBER, FolderLock, read_jsonl
 from ..tasks import make_env
 from .options import check_gate_list, check_log_planner, check_planner
 from .pretrained import pretrained, pretrained_gate
@@ -232,6 +232,10 @@ def calibrate_threshold(
 # ------------------------------------------------------------------ the calibration experiment
 
 CALIBRATION_KEY = ("spec", "target")
+
+CALIBRATION_SCHEMA = {"spec": str, "gate": str, "target": NUMBER, "threshold": NUMBER, "calibration_rate": NUMBER,
+                      "check_rate": NUMBER, "check_rewards": list}
+"""The fields (and types) every record of ``calibration.jsonl`` must hold."""
 """The fields of a calibration job (and of its record) that identify it in ``calibration.jsonl``."""
 
 CHECK_SEED0 = 1000
@@ -404,7 +408,7 @@ def calibration_markdown(records: Sequence[Mapping]) -> str:
 def read_calibration(log: str | os.PathLike) -> list[dict]:
     """The records of a ``calibration.jsonl``, one per (spec, target), in table order, without their job key."""
     records, seen = [], set()
-    for r in read_jsonl(log, what="calibration log"):
+    for r in read_jsonl(log, what="calibration log", schema=CALIBRATION_SCHEMA):
         k = job_key(r, CALIBRATION_KEY)
         if k not in seen:
             seen.add(k)
@@ -497,7 +501,13 @@ def calibrate_gates(checkpoint: str | os.PathLike, gates: Sequence[str], targets
                              runner.progress)
     pretrained(checkpoint).preset.replace(**planner)
     log = Path(out) / "calibration.jsonl"
-    check_log_planner(log, planner)
+    with FolderLock(out, "calibrate") as lock:
+        check_log_planner(log, planner)
+        return _calibrate_locked(jobs, log, out, runner, lock)
+
+
+def _calibrate_locked(jobs: list[dict], log: Path, out, runner: SweepRunner, lock: FolderLock) -> "CalibrationTable":
+    """:func:`calibrate_gates` once it holds ``out``."""
 
     def summary(job, r):
         from tqdm.auto import tqdm
@@ -507,5 +517,5 @@ def calibrate_gates(checkpoint: str | os.PathLike, gates: Sequence[str], targets
                    f"reward {sum(r['check_rewards']) / len(r['check_rewards']):.1f}")
 
     runner.run(calibrate_job, jobs, log, key=CALIBRATION_KEY, on_result=summary if runner.progress else None,
-               desc="calibration")
+               desc="calibration", schema=CALIBRATION_SCHEMA, guard=lock.check)
     return write_calibration(read_calibration(log), out)

@@ -67,7 +67,7 @@ from ..analysis import EXP1_COLUMNS, exp1_row, prediction_errors, skip_runs
 from ..factory import make_planner
 from ..gated import GatedPlanner
 from ..gates import GATES, gate_label, parse_gate_spec
-from ..io import read_jsonl
+from ..io import NUMBER, FolderLock, read_jsonl
 from ..tasks import make_env
 from ..video import FrameCapture, video_name, video_paths, write_clip
 from .options import check_gate_specs, check_log_planner, check_planner, check_seeds, device_field
@@ -83,6 +83,10 @@ __all__ = [
 
 EPISODE_KEY = ("spec", "seed")
 """The job fields that identify an episode in ``episodes.jsonl``."""
+
+EPISODE_SCHEMA = {"spec": str, "label": str, "seed": int, "reward": NUMBER, "steps": int, "replans": int,
+                  "replanned": str}
+"""The fields (and types) every record of ``episodes.jsonl`` must hold."""
 
 TABLE_COLUMNS = ("Method", "seeds", *EXP1_COLUMNS, *PAPER_COLUMNS)
 """The columns of ``table.csv`` and ``table.md``."""
@@ -236,12 +240,13 @@ def _report(job: dict, record: dict) -> None:
                f"{record['replans']} replans")
 
 
-def _run_jobs(jobs: list[dict], log: Path, planner: dict, runner: SweepRunner, burn_in: int = BURN_IN) -> list[dict]:
+def _run_jobs(jobs: list[dict], log: Path, planner: dict, runner: SweepRunner, burn_in: int = BURN_IN,
+              guard=None) -> list[dict]:
     """The jobs' records in job order: those of the log, and the missing ones run by ``runner``."""
     check_log_planner(log, planner)
     _check_log_burn_in(log, burn_in)
-    return runner.run(run_episode, jobs, log, key=EPISODE_KEY, desc="exp1 episodes",
-                      on_result=_report if runner.progress else None)
+    return runner.run(run_episode, jobs, log, key=EPISODE_KEY, desc="exp1 episodes", schema=EPISODE_SCHEMA,
+                      on_result=_report if runner.progress else None, guard=guard)
 
 
 def _check_log_burn_in(log: Path, burn_in: int) -> None:
@@ -315,6 +320,8 @@ def run_exp1(checkpoint: str | os.PathLike, gates: Sequence[str] | None, seeds: 
         TypeError: ``seeds`` is a number (a count) rather than the seeds.
         KeyError, TypeError, ValueError: a bad gate spec (:func:`~torchrl_aui.gates.make_gate`).
         JobError: an episode failed; the finished ones are in the log.
+        torchrl_aui.io.FolderLockedError: another process writes ``out``.
+        torchrl_aui.io.LoadError: a line of ``episodes.jsonl`` is not an episode record.
     """
     planner = check_planner(planner)
     runner = SweepRunner() if runner is None else runner
@@ -327,16 +334,16 @@ def run_exp1(checkpoint: str | os.PathLike, gates: Sequence[str] | None, seeds: 
     seeds = check_seeds(seeds)
     check_gate_specs(gates)
     out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    jobs = _with_videos(episode_jobs(checkpoint, gates, seeds, planner, device, burn_in), seeds, video_seeds,
-                        out / "videos", video_env)
-    records = _run_jobs(jobs, out / "episodes.jsonl", planner, runner, burn_in)
-    videos = _missing_videos(jobs)
-    rows = table_rows(records, gates, PAPER.get(task, {}) if paper is None else paper)
-    paths = write_table(rows, out)
-    if plots:
-        sizes = ", ".join(f"{k} {v}" for k, v in planner.items()) or "preset planner"
-        paths += write_figures(records, rows, out, title=f"Experiment I, {task}\n({sizes})")
+    with FolderLock(out, "exp1") as lock:
+        jobs = _with_videos(episode_jobs(checkpoint, gates, seeds, planner, device, burn_in), seeds, video_seeds,
+                            out / "videos", video_env)
+        records = _run_jobs(jobs, out / "episodes.jsonl", planner, runner, burn_in, guard=lock.check)
+        videos = _missing_videos(jobs)
+        rows = table_rows(records, gates, PAPER.get(task, {}) if paper is None else paper)
+        paths = write_table(rows, out)
+        if plots:
+            sizes = ", ".join(f"{k} {v}" for k, v in planner.items()) or "preset planner"
+            paths += write_figures(records, rows, out, title=f"Experiment I, {task}\n({sizes})")
     return Exp1Result(records, rows, paths, videos)
 
 

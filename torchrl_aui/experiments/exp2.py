@@ -26,9 +26,9 @@ import numpy as np
 import torch
 
 from ..analysis import EXP2_COLUMNS, MissingRunsError, exp2_row, paired_episodes
-from ..io import read_json
+from ..io import NUMBER, FolderLock, LoadError, read_json
 from ..tasks import get_task
-from ..training import train
+from ..training import METRICS, train
 from .options import PRESET_FIELDS, check_gate_specs, check_seeds, device_field
 from .paper_online import PAPER_ONLINE_COLUMNS, paper_online_row
 from .sweep import SweepRunner
@@ -38,6 +38,10 @@ __all__ = ["DEFAULT_GATES", "RUNS_KEY", "EXP2_REPORT_COLUMNS", "Exp2Result", "Ex
 
 DEFAULT_GATES = ("baseline", "nskip:n=3", "nskip:n=4", "fut:beta=4,lookahead=1", "bicho:beta=8,lookahead=10")
 """The gates of the paper's Cartpole block (``baseline`` is PETS)."""
+
+RUNS_SCHEMA = {"gate": str, "seed": int, "episodes": int, "label": str, "best": NUMBER, "replan_rate": NUMBER,
+               "wall": NUMBER}
+"""The fields (and types) every record of ``runs.jsonl`` must hold."""
 
 RUNS_KEY = ("gate", "seed", "episodes")
 """What identifies a run in ``runs.jsonl``: a rerun with more episodes continues every run from its checkpoint."""
@@ -168,8 +172,14 @@ def run_exp2(task: str, gates: Sequence[str], seeds: Sequence[int], *, preset: s
     experiment = {"task": task, "preset": preset, "episodes": episodes, "seeds": seeds, "methods": methods,
                   "overrides": _overrides(task, preset, overrides)}
     out = Path(out)
+    with FolderLock(out, "exp2") as lock:
+        return _run_exp2(task, preset, episodes, seeds, methods, experiment, out, runner, device, lock)
+
+
+def _run_exp2(task: str, preset: str, episodes: int, seeds: list[int], methods: dict, experiment: dict, out: Path,
+              runner: SweepRunner | None, device, lock: FolderLock) -> Exp2Result:
+    """:func:`run_exp2` once it holds ``out``; each run's folder is held by its own job."""
     _check_same_setting(out / "experiment.json", experiment)
-    out.mkdir(parents=True, exist_ok=True)
     (out / "experiment.json").write_text(json.dumps(experiment, indent=2))
     jobs = [{"task": task, "preset": preset, "episodes": episodes, "seed": seed, "gate": spec, "label": label,
              "out_dir": str(_run_dir(out, label, seed)), "overrides": experiment["overrides"], **device_field(device)}
@@ -182,7 +192,7 @@ def run_exp2(task: str, gates: Sequence[str], seeds: Sequence[int], *, preset: s
         tqdm.write(f"{r['label']} seed {r['seed']}: best {r['best']:.1f}, replan {r['replan_rate']:.0%}, "
                    f"{r['wall']:.0f} s")
 
-    records = runner.run(exp2_job, jobs, out / "runs.jsonl", key=RUNS_KEY,
+    records = runner.run(exp2_job, jobs, out / "runs.jsonl", key=RUNS_KEY, schema=RUNS_SCHEMA, guard=lock.check,
                          on_result=summary if runner.progress else None, desc=f"exp2 runs ({task})")
     return Exp2Result(out, experiment, records)
 
@@ -209,16 +219,46 @@ def read_runs(root: str | os.PathLike, methods: Sequence[str], seeds: Sequence[i
         runs[label] = {}
         for seed in seeds:
             path = _run_dir(root, label, seed) / "metrics.csv"
-            rows = []
-            if path.exists():
-                with open(path) as f:
-                    rows = [{k: float(v) for k, v in r.items()} for r in csv.DictReader(f)]
+            rows = read_metrics(path) if path.exists() else []
             if len(rows) < episodes + 1:
                 missing.append(f"{label} seed {seed} ({max(len(rows) - 1, 0)}/{episodes} planner episodes)")
             runs[label][seed] = rows[: episodes + 1]
     if missing:
         raise MissingRunsError("incomplete runs: " + "; ".join(missing))
     return runs
+
+
+def read_metrics(path: str | os.PathLike) -> list[dict[str, float]]:
+    """The rows of a run's ``metrics.csv`` as numbers.
+
+    Raises:
+        torchrl_aui.io.LoadError: a column of :data:`~torchrl_aui.training.METRICS`
+            is missing, or a value is not a number; the message names the
+            file and the line.
+    """
+    path = Path(path)
+    with open(path, newline="") as f:
+        reader = csv.DictReader(f)
+        missing = [c for c in METRICS if c not in (reader.fieldnames or [])]
+        if missing:
+            raise LoadError(f"run metrics {path}: no column {missing} (it has {reader.fieldnames})")
+        rows = []
+        for line, row in enumerate(reader, 2):
+            try:
+                rows.append({k: float(v) for k, v in row.items() if k is not None})
+            except (TypeError, ValueError):
+                bad = next(k for k, v in row.items() if not _is_number(v))
+                raise LoadError(f"run metrics {path}, line {line}: column {bad!r} is not a number: "
+                                f"{row[bad]!r}") from None
+    return rows
+
+
+def _is_number(value) -> bool:
+    try:
+        float(value)
+    except (TypeError, ValueError):
+        return False
+    return True
 
 
 def _baseline_episode_time(by_seed: Mapping[int, Sequence[Mapping]]) -> float:
@@ -410,7 +450,12 @@ def exp2_report(runs_dir: str | os.PathLike, out: str | os.PathLike | None = Non
     table = exp2_table(runs, task=experiment["task"], baseline=baseline)
     base_ep = _baseline_episode_time(runs[baseline])
     out = Path(out) if out is not None else root / "report"
-    out.mkdir(parents=True, exist_ok=True)
+    with FolderLock(out, "report"):
+        return _write_report(runs, table, experiment, base_ep, root, out, keep_runs)
+
+
+def _write_report(runs: dict, table: list[dict], experiment: dict, base_ep: float, root: Path, out: Path,
+                  keep_runs: bool) -> "Exp2Report":
     result = Exp2Report(table, exp2_markdown(table, experiment, base_ep), out)
     result.table_md.write_text(result.markdown)
     with open(result.table_csv, "w", newline="") as f:

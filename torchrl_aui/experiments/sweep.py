@@ -166,26 +166,42 @@ def _job_keys(jobs: Sequence[Job], key: KeySpec) -> list[str]:
     return keys
 
 
-def _finished(log: Path, key: KeySpec) -> dict[str, dict]:
+def _finished(log: Path, key: KeySpec, schema: Mapping[str, Any] | None = None) -> dict[str, dict]:
     """The records of ``log`` by job key (the first of each key).
 
-    A record without ``"job_key"`` (written before the experiment ran on this
-    runner) counts as finished when ``key`` is a list of fields that it holds
-    all of; it is keyed by them, and returned with its key added.
+    Every record must be a JSON object that meets ``schema`` and holds its
+    ``"job_key"``: with ``key`` a list of fields, the canonical JSON of
+    exactly those fields. A record without ``"job_key"`` (written before the
+    experiment ran on this runner) counts as finished when it holds all of
+    ``key``'s fields; it is keyed by them, and returned with its key added.
+    Anything else is a :class:`~torchrl_aui.io.LoadError` naming the line.
     """
-    finished, unkeyed = {}, 0
     by_fields = key is not None and not callable(key)
-    for record in read_jsonl(log, what="sweep log"):
-        if isinstance(record, dict) and isinstance(record.get(KEY_FIELD), str):
+
+    def check(record: dict) -> None:
+        value = record.get(KEY_FIELD)
+        if value is None:
+            if not by_fields or not all(name in record for name in key):
+                raise ValueError(f"the record has no {KEY_FIELD!r}" + (f" nor the key fields {list(key)}"
+                                                                       if by_fields else ""))
+            return
+        if not isinstance(value, str):
+            raise ValueError(f"{KEY_FIELD!r} must be a string, got {type(value).__name__} {value!r}")
+        if by_fields:
+            try:
+                fields = json.loads(value)
+            except json.JSONDecodeError:
+                fields = None
+            if not isinstance(fields, dict) or sorted(fields) != sorted(key):
+                raise ValueError(f"unknown job key {value!r}: this sweep's jobs are keyed by {list(key)}")
+
+    finished = {}
+    for record in read_jsonl(log, what="sweep log", schema=schema or {}, check=check):
+        if isinstance(record.get(KEY_FIELD), str):
             finished.setdefault(record[KEY_FIELD], record)
-        elif by_fields and isinstance(record, dict) and all(name in record for name in key):
+        else:
             k = job_key(record, key)
             finished.setdefault(k, {KEY_FIELD: k, **record})
-        else:
-            unkeyed += 1
-    if unkeyed:
-        warnings.warn(f"sweep log {log}: {unkeyed} record(s) without a {KEY_FIELD!r} field (or the key fields); "
-                      f"they stay in the file but do not count as finished jobs", stacklevel=3)
     return finished
 
 
@@ -248,23 +264,47 @@ def _in_process(fn: JobFn, todo: Iterable[tuple[int, dict]], stop: list) -> Iter
 
 def _process_pool(fn: JobFn, todo: list[tuple[int, dict]], workers: int, stop: list,
                   imports: Sequence[str]) -> Iterator[_Outcome]:
-    """The jobs on a pool of ``workers`` spawned processes."""
-    def wait_one(pending):
-        done, _ = cf.wait(pending, return_when=cf.FIRST_COMPLETED)
-        future = next(iter(done))
-        try:
-            return future, future.result()
-        except cf.process.BrokenProcessPool as err:
-            return future, (False, (_POOL_BROKEN, "".join(traceback.format_exception(err))))
-        except Exception as err:
-            return future, (False, err)
+    """The jobs on a pool of ``workers`` spawned processes.
 
+    When a worker dies (``kill -9``, out of memory) the pool breaks and
+    every job in flight fails with it: the pool is started again and those
+    jobs are submitted again, each at most once more. A job in flight at a
+    second break is reported failed: the one whose worker dies every time,
+    or one that ran beside it both times; a rerun runs whichever is missing.
+    """
     context = multiprocessing.get_context("spawn")
-    pool = cf.ProcessPoolExecutor(max_workers=min(workers, len(todo)), mp_context=context)
+    size = min(workers, len(todo))
+    pool = [cf.ProcessPoolExecutor(max_workers=size, mp_context=context)]
+    broken_before: set[int] = set()
+    items: dict[cf.Future, tuple[tuple[int, dict], cf.ProcessPoolExecutor]] = {}
+
+    def submit(item):
+        future = pool[0].submit(_call, fn, item[1], imports)
+        items[future] = (item, pool[0])
+        return future
+
+    def wait_one(pending):
+        while True:
+            done, _ = cf.wait(pending, return_when=cf.FIRST_COMPLETED)
+            future = next(iter(done))
+            item, owner = items.pop(future)
+            try:
+                return future, future.result()
+            except cf.process.BrokenProcessPool as err:
+                if item[0] in broken_before:
+                    return future, (False, (_POOL_BROKEN, "".join(traceback.format_exception(err))))
+                broken_before.add(item[0])
+                if owner is pool[0]:  # the first of its jobs to report the break: a new pool
+                    owner.shutdown(wait=False, cancel_futures=True)
+                    pool[0] = cf.ProcessPoolExecutor(max_workers=size, mp_context=context)
+                pending[submit(item)] = pending.pop(future)
+            except Exception as err:
+                return future, (False, err)
+
     try:
-        yield from _schedule(lambda item: pool.submit(_call, fn, item[1], imports), wait_one, todo, workers, stop)
+        yield from _schedule(submit, wait_one, todo, workers, stop)
     finally:
-        pool.shutdown(wait=True, cancel_futures=True)
+        pool[0].shutdown(wait=True, cancel_futures=True)
 
 
 def _import_ray():
@@ -399,7 +439,8 @@ class SweepRunner:
                    imports=tuple(getattr(args, "imports", ()) or ()))
 
     def run(self, fn: JobFn, jobs: Iterable[Job], log: str | os.PathLike, *, key: KeySpec = None,
-            on_result: Callable[[dict, dict], Any] | None = None, desc: str = "sweep") -> list[dict]:
+            on_result: Callable[[dict, dict], Any] | None = None, desc: str = "sweep",
+            schema: Mapping[str, Any] | None = None, guard: Callable[[], None] | None = None) -> list[dict]:
         """Runs the jobs that ``log`` does not hold yet and returns every job's record, in job order.
 
         Args:
@@ -411,6 +452,11 @@ class SweepRunner:
             on_result: called as ``on_result(job, record)`` in the driver
                 for each job finished by this call, in the order they finish.
             desc: the progress bar's label.
+            schema: ``{field: type}`` that every record of the log must
+                meet (:func:`~torchrl_aui.io.read_jsonl`).
+            guard: called before each record is appended; e.g. a
+                :meth:`~torchrl_aui.io.FolderLock.check` that raises when
+                another process took the folder.
 
         Returns:
             One record per job: ``fn``'s result and ``"job_key"``, as read back
@@ -423,14 +469,19 @@ class SweepRunner:
             ValueError: two jobs have the same key, or a result has a
                 ``"job_key"`` field of its own.
             KeyError: a job lacks one of the ``key`` fields.
-            JobError: a job raised (or its worker died). No new job starts
-                then; the ones already running finish and are logged first.
+            JobError: a job raised, or its worker died twice. No new job
+                starts then; the ones already running finish and are logged
+                first. (A worker that dies once, e.g. killed, has its jobs
+                run again on a new one: Ray retries the task, the local pool
+                is started again.)
+            torchrl_aui.io.LoadError: a record of the log is not a record of
+                this sweep (the message names the file and the line).
             ImportError: the ``"ray"`` backend without Ray installed.
         """
         jobs = [dict(job) if isinstance(job, Mapping) else job for job in jobs]
         keys = _job_keys(jobs, key)
         log = Path(log)
-        finished = _finished(log, key)
+        finished = _finished(log, key, schema)
         todo = [(i, job) for i, (job, k) in enumerate(zip(jobs, keys)) if k not in finished]
         if todo:
             self._check_fn(fn)
@@ -446,6 +497,8 @@ class SweepRunner:
                 except (JobError, TypeError, ValueError) as err:
                     stop.append(err)
                     continue
+                if guard is not None:
+                    guard()
                 append_jsonl(log, record)
                 finished[keys[index]] = record
                 bar.update()

@@ -480,15 +480,19 @@ class Checkpointing(RunHook):
         model, optimizer, buffer, gate: the parts whose state is saved.
         record: the entries that identify the run, saved as they are.
         hooks: further hooks whose state is saved, by name.
+        guard: called before each save; raises to stop a run whose folder
+            another process took (:meth:`~torchrl_aui.io.FolderLock.check`).
     """
 
     ops = (("post_steps_log", "save"),)
 
     def __init__(self, path: str | Path, ctx: RunContext, *, model, optimizer, buffer: ReplayBuffer,
-                 gate: ReplanGate, record: Mapping[str, Any], hooks: Mapping[str, TrainerHookBase] | None = None):
+                 gate: ReplanGate, record: Mapping[str, Any], hooks: Mapping[str, TrainerHookBase] | None = None,
+                 guard: Callable[[], None] | None = None):
         self.path, self.ctx, self.record = Path(path), ctx, dict(record)
         self.model, self.optimizer, self.buffer, self.gate = model, optimizer, buffer, gate
         self.hooks = dict(hooks or {})
+        self.guard = guard
 
     def state_dict(self) -> dict[str, Any]:
         """The checkpoint payload at the end of iteration ``ctx.iteration``."""
@@ -526,6 +530,8 @@ class Checkpointing(RunHook):
 
     def save(self, batch=None) -> None:
         """Writes :meth:`state_dict` to :attr:`path` (a ``post_steps_log`` op: what it returns would be logged)."""
+        if self.guard is not None:
+            self.guard()
         save_checkpoint(self.path, self.state_dict())
 
 

@@ -27,7 +27,7 @@ from ..factory import make_model, make_planner
 from ..gated import GatedPlanner
 from ..gates import ReplanGate, make_gate
 from ..gates.registry import describe_gate
-from ..io import provenance
+from ..io import FolderLock, provenance
 from ..models.train import EnsembleNLLLoss
 from ..planners.cem import CEMPlanner
 from ..tasks.base import Preset, Task, check_task_horizon, get_task, make_env
@@ -136,15 +136,26 @@ def train(
     Returns:
         A :class:`RunResult` with one metrics row per episode.
 
+    The run holds ``out_dir`` while it writes (:class:`~torchrl_aui.io.FolderLock`):
+    a second ``train`` into the same folder is refused at once.
+
     Raises:
         CheckpointError: on resume, an unreadable checkpoint or one of
             another run.
+        torchrl_aui.io.FolderLockedError: another process writes ``out_dir``.
         ValueError: ``preset.task_horizon`` longer than the env's episode
             length (see :class:`~torchrl_aui.tasks.Preset`).
     """
     task, preset, episodes = _resolve(task, preset, episodes, preset_overrides)
     out_dir = Path(out_dir if out_dir is not None else f"runs/{task.name}/seed{seed}")
-    out_dir.mkdir(parents=True, exist_ok=True)
+    with FolderLock(out_dir, "train") as lock:
+        return _train(task, preset, episodes, seed, out_dir, resume, gate, refit_window, logger, device, progress,
+                      hooks, video, preset_overrides, lock)
+
+
+def _train(task: Task, preset: Preset, episodes: int, seed: int, out_dir: Path, resume: bool, gate, refit_window: int,
+           logger, device, progress: bool, hooks, video, preset_overrides: dict, lock: FolderLock) -> RunResult:
+    """:func:`train` once it holds ``out_dir``."""
     torch.manual_seed(seed)
     model = make_model(task, preset, device=device)
     planner = make_planner(task, model, preset)
@@ -160,7 +171,7 @@ def train(
         named = _with_video(named, EpisodeVideo(ctx, out_dir / "videos", video, last=episodes))
     named.update(_user_hook_names(hooks, named))
     checkpointing = Checkpointing(out_dir / "checkpoint.pt", ctx, model=model, optimizer=optimizer, buffer=buffer,
-                                  gate=policy.gate, record=record, hooks=named)
+                                  gate=policy.gate, record=record, hooks=named, guard=lock.check)
     _restore(checkpointing, resume, run)
     if ctx.iteration > episodes:
         return RunResult(ctx.rows, model, planner, policy, out_dir)
