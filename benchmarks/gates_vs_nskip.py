@@ -29,7 +29,9 @@ Three phases, each resumable (finished work is appended to a jsonl file in
    others are searched per target.
 2. **Episodes.** PETS, N-Skip for every ``--nskip`` n, each calibrated gate
    and each ``--fixed`` spec (a gate with its threshold set, e.g. the paper's
-   rows at the paper's β) run on the same episodes, one per seed of the
+   rows at the paper's β, or a budgeted gate, ``spread:budget=0.2``, which
+   needs no calibration and is a row of its family's budget curve) run on
+   the same episodes, one per seed of the
    ``--seeds`` list (env seed 10000 + seed, :func:`torchrl_aui.experiments.run_episode`
    of Experiment I; ``episodes.jsonl``).
 3. **Report.** Every gate row is compared with N-Skip at its own mean
@@ -179,7 +181,11 @@ def report(out: Path, calibrations: list[dict], episodes: list[dict], fixed_spec
         row(c["family"], c["target"], c["spec"], c["threshold"])
     for spec in fixed_specs:
         name, params = parse_gate_spec(spec)
-        row(spec + " (fixed)", "", spec, params.get(GATES[name].threshold_name, ""))
+        if "budget" in params:
+            family = ",".join([name, *(f"{k}={v}" for k, v in params.items() if not k.startswith("budget"))])
+            row(family.replace(",", ":", 1) + " (budget)", params["budget"], spec, "")
+        else:
+            row(spec + " (fixed)", "", spec, params.get(GATES[name].threshold_name, ""))
     with open(out / "table.csv", "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=list(COLUMNS))
         w.writeheader()
@@ -234,14 +240,15 @@ def _paper_families(families: dict) -> dict[str, str]:
     """The paper's row-name prefix of each family (``FSA``, ``FUT01β``, ``BICHO20β``), first family first."""
     prefixes = {}
     for fam in families:
-        match = re.match(r"[A-Z]+(\d+)?", gate_label(fam.removesuffix(" (fixed)")))
+        match = re.match(r"[A-Z]+(\d+)?", gate_label(fam.removesuffix(" (fixed)").removesuffix(" (budget)")))
         prefixes.setdefault(match.group(0) + ("β" if match.group(1) else ""), fam)
     return prefixes
 
 
 def _style(fam: str, n: int) -> dict:
-    fixed = fam.endswith("(fixed)")
-    return {"marker": "*" if fixed else "o", "ms": 6 if fixed else 4, "capsize": 2, "ls": "-" if n > 1 else "none"}
+    fixed, budget = fam.endswith("(fixed)"), fam.endswith("(budget)")
+    return {"marker": "*" if fixed else "D" if budget else "o", "ms": 6 if fixed else 4, "capsize": 2,
+            "ls": ("--" if budget else "-") if n > 1 else "none"}
 
 
 def _draw_rewards(ax, families: dict, colors: dict, by_spec: dict, nskip_specs: list[str], paper: dict) -> None:

@@ -7,12 +7,12 @@ resumable :class:`SweepRunner` (local processes or a Ray cluster). The
 """
 from .calibration import CalibrationResult, calibrate_threshold
 from .sweep import BACKENDS, KEY_FIELD, JobError, SweepRunner, example_job, job_key, run_sweep
-from .calibration import (CALIBRATION_KEY, CHECK_SEED0, CalibrationTable, calibrate_gates, calibrate_job,
+from .calibration import (CALIBRATION_KEY, CALIBRATION_SCHEMA, CHECK_SEED0, CalibrationTable, calibrate_gates, calibrate_job,
                           calibration_markdown, read_calibration, write_calibration)
-from .exp2 import (DEFAULT_GATES, EXP2_REPORT_COLUMNS, RUNS_KEY, Exp2Report, Exp2Result, exp2_job, exp2_markdown,
-                   exp2_report, exp2_table, plot_exp2, read_runs, run_exp2)
+from .exp2 import (DEFAULT_GATES, EXP2_REPORT_COLUMNS, RUNS_KEY, RUNS_SCHEMA, Exp2Report, Exp2Result, exp2_job,
+                   exp2_markdown, exp2_report, exp2_table, plot_exp2, read_metrics, read_runs, run_exp2)
 from .paper_online import PAPER_ONLINE, PAPER_ONLINE_COLUMNS, paper_online_row
-from .exp1 import (EPISODE_KEY, TABLE_COLUMNS, Exp1Result, episode_jobs, gate_family, plan_ages, plot_gate_scores,
+from .exp1 import (BURN_IN, EPISODE_KEY, EPISODE_SCHEMA, TABLE_COLUMNS, Exp1Result, episode_jobs, gate_family, plan_ages, plot_gate_scores,
                    plot_reward_vs_replanning, plot_trajectory_quality, run_episode, run_exp1, table_rows,
                    write_figures, write_table)
 from .options import (PLANNER_FIELDS, PRESET_FIELDS, check_gate_list, check_gate_specs, check_log_planner, check_planner,
@@ -33,6 +33,7 @@ __all__ = [
     "job_key",
     "run_sweep",
     "CALIBRATION_KEY",
+    "CALIBRATION_SCHEMA",
     "CHECK_SEED0",
     "CalibrationTable",
     "calibrate_gates",
@@ -45,6 +46,7 @@ __all__ = [
     "DEFAULT_GATES",
     "EXP2_REPORT_COLUMNS",
     "RUNS_KEY",
+    "RUNS_SCHEMA",
     "Exp2Report",
     "Exp2Result",
     "exp2_job",
@@ -53,11 +55,14 @@ __all__ = [
     "exp2_table",
     "plot_exp2",
     "read_runs",
+    "read_metrics",
     "run_exp2",
     "PAPER_ONLINE",
     "PAPER_ONLINE_COLUMNS",
     "paper_online_row",
     "EPISODE_KEY",
+    "EPISODE_SCHEMA",
+    "BURN_IN",
     "PLANNER_FIELDS",
     "TABLE_COLUMNS",
     "Exp1Result",

@@ -33,7 +33,7 @@ from .pretrained import pretrained, pretrained_gate
 from .sweep import KEY_FIELD, SweepRunner, job_key
 
 __all__ = ["CalibrationResult", "calibrate_threshold", "CalibrationTable", "calibrate_gates", "calibrate_job",
-           "read_calibration", "write_calibration", "calibration_markdown", "CALIBRATION_KEY", "CHECK_SEED0"]
+           "read_calibration", "write_calibration", "calibration_markdown", "CALIBRATION_KEY", "CALIBRATION_SCHEMA", "CHECK_SEED0"]
 
 
 @dataclass

@@ -76,7 +76,7 @@ from .pretrained import pretrained, pretrained_gate
 from .sweep import SweepRunner
 
 __all__ = [
-    "EPISODE_KEY", "TABLE_COLUMNS", "Exp1Result", "episode_jobs", "gate_family", "plan_ages", "plot_gate_scores",
+    "BURN_IN", "EPISODE_KEY", "EPISODE_SCHEMA", "TABLE_COLUMNS", "Exp1Result", "episode_jobs", "gate_family", "plan_ages", "plot_gate_scores",
     "plot_reward_vs_replanning", "plot_trajectory_quality", "run_episode", "run_exp1", "table_rows",
     "write_figures", "write_table",
 ]

@@ -33,8 +33,8 @@ from .options import PRESET_FIELDS, check_gate_specs, check_seeds, device_field
 from .paper_online import PAPER_ONLINE_COLUMNS, paper_online_row
 from .sweep import SweepRunner
 
-__all__ = ["DEFAULT_GATES", "RUNS_KEY", "EXP2_REPORT_COLUMNS", "Exp2Result", "Exp2Report", "run_exp2",
-           "exp2_job", "read_runs", "exp2_table", "exp2_markdown", "plot_exp2", "exp2_report"]
+__all__ = ["DEFAULT_GATES", "RUNS_KEY", "RUNS_SCHEMA", "EXP2_REPORT_COLUMNS", "Exp2Result", "Exp2Report", "run_exp2",
+           "exp2_job", "read_runs", "read_metrics", "exp2_table", "exp2_markdown", "plot_exp2", "exp2_report"]
 
 DEFAULT_GATES = ("baseline", "nskip:n=3", "nskip:n=4", "fut:beta=4,lookahead=1", "bicho:beta=8,lookahead=10")
 """The gates of the paper's Cartpole block (``baseline`` is PETS)."""
