@@ -26,6 +26,8 @@ key                                       shape           meaning
 ``("gate", "steps_since_replan")``        ``[*B, 1]``     actions of the previous plan executed before now
 ``("gate", "episode", "steps")``          ``[*B, 1]``     steps of this episode before now (a budget's)
 ``("gate", "episode", "replans")``        ``[*B, 1]``     replans of this episode before now (a budget's)
+``("gate", "episode", "fresh_log")``      ``[*B, 1]``     sum of log scores of fresh plans so far (a budget's)
+``("gate", "episode", "fresh")``          ``[*B, 1]``     how many (a budget's)
 ========================================  ==============  ===========================================
 
 Entry ``k`` of a plan describes the transition caused by ``plan.action[k]``:
@@ -51,3 +53,5 @@ GATE_SCORE = ("gate", "score")
 GATE_STEPS = ("gate", "steps_since_replan")
 GATE_EPISODE_STEPS = ("gate", "episode", "steps")
 GATE_EPISODE_REPLANS = ("gate", "episode", "replans")
+GATE_EPISODE_FRESH_LOG = ("gate", "episode", "fresh_log")
+GATE_EPISODE_FRESH = ("gate", "episode", "fresh")

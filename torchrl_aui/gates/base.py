@@ -42,6 +42,8 @@ DEFAULT_GATE_KEYS: dict[str, NestedKey] = {
     "score": K.GATE_SCORE,
     "episode_steps": K.GATE_EPISODE_STEPS,
     "episode_replans": K.GATE_EPISODE_REPLANS,
+    "episode_fresh_log": K.GATE_EPISODE_FRESH_LOG,
+    "episode_fresh": K.GATE_EPISODE_FRESH,
 }
 """Names a gate's keys go by in :meth:`ReplanGate.set_keys`, with their defaults."""
 

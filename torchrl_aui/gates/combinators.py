@@ -24,6 +24,12 @@ __all__ = ["GateWrapper", "MaxAge", "Warmup", "Probe", "Budget"]
 MAX_LOG_STEP = 8.0
 """The largest ``|log|`` of the factor by which a budget corrects its threshold."""
 
+FOLLOW = ("spending", "scores")
+"""How a :class:`Budget` follows the model within an episode."""
+
+FRESH_PRIOR = 4.0
+"""With ``follow="scores"``, how many fresh-plan scores the trend between episodes counts as."""
+
 GAIN = 5.0
 """The default gain of a budget's within-episode correction (``docs/gates.md``, "Budgets", says how it was chosen)."""
 
@@ -302,46 +308,39 @@ class Budget(GateWrapper):
     ``gate`` scores every row as it always does; the budget trusts a row iff
     that score is at most a threshold of its own (below it, for a strict
     gate), in the score's units, whatever the gate's own threshold. The
-    threshold has two factors:
+    threshold is ``theta * exp(u)``:
 
-    * ``theta``, read off a *reference*, the decisions of the last ``memory``
-      episodes: the score that would have replanned ``rate`` of the
-      reference's steps, forced replans included
-      (:func:`~torchrl_aui.gates.threshold_for_rate`);
-    * ``exp(u)``, a correction in log space, ``u = drift + gain * (c - e) /
-      (rate * T)``. ``c`` is what the row has spent of its ``rate * T``
-      replans in this episode and ``e`` what the reference's *profile*
-      expected by this step (the share of the reference's replans made
-      before it). This is online quantile tracking with the profile in place
-      of a constant target: a swing-up that took 40 % of the replans keeps
-      them, rather than the rate being evened out over the episode, and a
-      model whose scores moved since the last episode is followed within
-      this one. ``drift`` is the trend of the scores: after each episode it
-      moves by ``trend`` times the gap between itself and ``log`` of the
-      ratio of the new ``theta`` to the last, so that a model whose scores
-      shrink every episode (a learning one) is met at the start of the
-      next. On a model that does not change, ``theta`` settles where it
-      replans ``rate`` of its own episode's steps, and ``drift`` near 0.
+    * ``theta`` is read off a *reference*, the last ``memory`` episodes: the
+      score that would have replanned ``rate`` of their steps, forced
+      replans included (:func:`~torchrl_aui.gates.threshold_for_rate`). It
+      changes only between episodes.
+    * ``u`` follows the model within an episode. With ``follow="spending"``,
+      ``u = drift + gain * (c - e) / (rate * T)``: ``c`` is what the row has
+      spent of its ``rate * T`` replans and ``e`` what the reference had
+      spent by the same step of its episode, scaled to the budget (online
+      quantile tracking against the reference's spending profile, so that
+      the allocation within an episode is not evened out). With
+      ``follow="scores"``, ``u`` is how much larger, in log, this episode's
+      fresh-plan scores (one step after a replan) are than the reference's
+      over the same steps, blended with ``drift`` (worth
+      :data:`FRESH_PRIOR` scores). ``drift`` is the trend of ``log theta``
+      between episodes (weight ``trend``): a learning model's scores shrink
+      every episode. ``|u| <= 8`` (:data:`MAX_LOG_STEP`), and only positive
+      thresholds are corrected.
 
-    The correction is bounded to ``exp(±8)`` and applies to positive
-    thresholds (the scores of every gate here are ``>= 0``). In the first
-    episode the reference is the open episode itself, without the
-    correction, and before it holds ``min_scores`` scores the gate's own
-    verdict decides.
+    In the first episode the reference is the open episode itself, without
+    ``u``, and until it holds ``min_scores`` scores the gate's own verdict
+    decides. An episode runs from one reset of the batch's first row
+    (``is_init``) to the next; an episode of a single call (a collector's
+    probe) is dropped.
 
-    An episode of the budget runs from one reset of the batch's first row
-    (``is_init``, which :meth:`~torchrl_aui.gated.GatedPlanner.prepare_env`
-    provides) to the next. Where the state lives:
-
-    * each row's steps and replans in the episode are tensordict entries
-      (:meth:`episode_specs`, ``("gate", "episode", ...)``), zeroed by the
-      primer when the env resets;
-    * the reference, ``drift`` and :attr:`history` are module state shared
-      by all rows of the batch, like FSA's error sample. It is saved with
-      ``state_dict`` (extra state, so a checkpoint resumes it exactly) and
-      is not a buffer, so a collector's weight update does not overwrite
-      it. Each process of a multi-process collector holds its own copy,
-      which holds the rate of its own envs.
+    Each row's counts in its episode are tensordict entries
+    (:meth:`episode_specs`, zeroed by the primer on reset). The reference,
+    ``drift`` and :attr:`history` (per episode: rate, ``theta``, ``drift``)
+    are module state shared by the rows of a batch: extra state, saved by
+    ``state_dict`` but not a buffer, so a collector's weight update leaves
+    it alone, and each process of a multi-process collector holds its own.
+    ``docs/gates.md`` ("Budgets") has the measurements.
 
     Args:
         gate: a thresholded gate (its score rises as the plan is trusted less).
@@ -352,6 +351,9 @@ class Budget(GateWrapper):
             raises its threshold by a factor ``exp(gain / (rate * T))``.
         trend: the weight of the last episode in ``drift``, in ``[0, 1]``
             (0: no trend).
+        follow: how the threshold follows the model within an episode,
+            ``"spending"`` (against the reference's spending profile) or
+            ``"scores"`` (the fresh-plan scores against the reference's).
         min_scores: the fewest scores a threshold is read from.
 
     Examples:
@@ -370,7 +372,7 @@ class Budget(GateWrapper):
     """
 
     def __init__(self, gate: ReplanGate, rate: float, *, memory: int = 1, gain: float = GAIN,
-                 trend: float = 0.5, min_scores: int = 10):
+                 trend: float = 0.5, follow: str = "spending", min_scores: int = 10):
         super().__init__(gate)
         rate = float(rate)
         if not 0.0 < rate <= 1.0:
@@ -382,7 +384,9 @@ class Budget(GateWrapper):
         self.trend = float(trend)
         if not 0.0 <= self.trend <= 1.0:
             raise ValueError(f"Budget: trend must be in [0, 1], got {trend}")
-        self.rate, self.memory, self.min_scores = rate, int(memory), int(min_scores)
+        if follow not in FOLLOW:
+            raise ValueError(f"Budget: follow must be one of {FOLLOW}, got {follow!r}")
+        self.rate, self.memory, self.min_scores, self.follow = rate, int(memory), int(min_scores), follow
         self.drift = 0.0
         self.history: list[dict] = []
         self._past: list[dict] = []
@@ -407,8 +411,9 @@ class Budget(GateWrapper):
 
     def episode_specs(self):
         specs = dict(self.gate.episode_specs())
-        for name in ("episode_steps", "episode_replans"):
+        for name in ("episode_steps", "episode_replans", "episode_fresh"):
             specs[self._keys[name]] = Unbounded(shape=(1,), dtype=torch.int64)
+        specs[self._keys["episode_fresh_log"]] = Unbounded(shape=(1,), dtype=torch.float64)
         return specs
 
     def trust(self, td, step):
@@ -419,9 +424,19 @@ class Budget(GateWrapper):
         theta = ref.thresholds(torch.full(score.shape, self.rate, dtype=torch.float64), self.strict)
         if self._ref is not None:
             steps = td.get(self._keys["episode_steps"]).reshape(-1).to("cpu")
-            spent = td.get(self._keys["episode_replans"]).reshape(-1).to("cpu", torch.float64)
-            budget = self.rate * ref.length
-            u = self.drift + self.gain * (spent - budget * ref.share_before(steps)) / budget
+            if self.follow == "spending":
+                spent = td.get(self._keys["episode_replans"]).reshape(-1).to("cpu", torch.float64)
+                budget = self.rate * ref.length
+                u = self.drift + self.gain * (spent - budget * ref.share_before(steps)) / budget
+            else:
+                total = td.get(self._keys["episode_fresh_log"]).reshape(-1).to("cpu", torch.float64)
+                count = td.get(self._keys["episode_fresh"]).reshape(-1).to("cpu", torch.float64)
+                fresh = (step.to("cpu") == 1) & (score.to("cpu") > 0)
+                total = total + torch.where(fresh, score.to("cpu", torch.float64).clamp_min(1e-300).log(), 0.0)
+                count = count + fresh.double()
+                shift = total / count.clamp_min(1.0) - ref.fresh_mean_before(steps + 1)
+                shift = torch.where(count > 0, shift, torch.zeros_like(shift))
+                u = (FRESH_PRIOR * self.drift + count * shift) / (FRESH_PRIOR + count)
             theta = torch.where(theta > 0, theta * u.clamp(-MAX_LOG_STEP, MAX_LOG_STEP).exp(), theta)
         theta = theta.to(score)
         return (score < theta) if self.strict else (score <= theta), score
@@ -435,12 +450,19 @@ class Budget(GateWrapper):
         reset = is_init.reshape(-1).to(torch.bool)
         if bool(reset[0]) and self._open.calls:
             self._close()
-        steps, spent = (_entry(td, self._keys[name], reset) for name in ("episode_steps", "episode_replans"))
-        replan = decision.replan.reshape(-1)
-        self._open.add(decision.score.reshape(-1), decision.forced.reshape(-1), replan, steps)
+        steps, spent, fresh_n = (_entry(td, self._keys[name], reset)
+                                 for name in ("episode_steps", "episode_replans", "episode_fresh"))
+        fresh_log = _entry(td, self._keys["episode_fresh_log"], reset, torch.float64)
+        replan, score = decision.replan.reshape(-1), decision.score.reshape(-1)
+        fresh = (decision.step.reshape(-1) == 1) & (score > 0)
+        log_score = torch.where(fresh, score.double().clamp_min(1e-300).log(), 0.0)
+        self._open.add(score, decision.forced.reshape(-1), replan, steps, log_score, fresh)
         shape = decision.replan.shape
-        decision.state[self._keys["episode_steps"]] = (steps + 1).reshape(shape)
-        decision.state[self._keys["episode_replans"]] = (spent + replan.to(spent.device, torch.long)).reshape(shape)
+        state = decision.state
+        state[self._keys["episode_steps"]] = (steps + 1).reshape(shape)
+        state[self._keys["episode_replans"]] = (spent + replan.to(spent.device, torch.long)).reshape(shape)
+        state[self._keys["episode_fresh"]] = (fresh_n + fresh.to(fresh_n.device, torch.long)).reshape(shape)
+        state[self._keys["episode_fresh_log"]] = (fresh_log + log_score.to(fresh_log.device)).reshape(shape)
 
     def _reference(self) -> "_Reference | None":
         """The past episodes, or with the open one while they hold fewer than ``min_scores`` scores."""
@@ -483,7 +505,7 @@ class Budget(GateWrapper):
         self._open, self._ref = _Episode.from_packed(state["open"]), None
 
     def extra_repr(self) -> str:
-        return f"rate={self.rate}, memory={self.memory}, gain={self.gain}, trend={self.trend}"
+        return f"rate={self.rate}, memory={self.memory}, gain={self.gain}, trend={self.trend}, follow={self.follow!r}"
 
 
 def _nonnegative(name: str, value: float) -> float:
@@ -493,13 +515,13 @@ def _nonnegative(name: str, value: float) -> float:
     return value
 
 
-def _entry(td: TensorDictBase, key, reset: torch.Tensor) -> torch.Tensor:
-    """The per-row episode counter ``key`` (``[N]`` int64), 0 where absent or where the row was just reset."""
+def _entry(td: TensorDictBase, key, reset: torch.Tensor, dtype=torch.long) -> torch.Tensor:
+    """The per-row episode entry ``key`` (``[N]``), 0 where absent or where the row was just reset."""
     value = td.get(key, None)
     n = reset.numel()
     if value is None:
-        return torch.zeros(n, dtype=torch.long, device=reset.device)
-    return value.reshape(n).long().masked_fill(reset.to(value.device), 0)
+        return torch.zeros(n, dtype=dtype, device=reset.device)
+    return value.reshape(n).to(dtype).masked_fill(reset.to(value.device), 0)
 
 
 class _Episode:
@@ -510,8 +532,12 @@ class _Episode:
         self.forced = self.steps = self.replans = self.calls = 0
         self.by_step = torch.zeros(0, dtype=torch.float64)
         self.rows = torch.zeros(0, dtype=torch.float64)
+        self.fresh_log = torch.zeros(0, dtype=torch.float64)
+        self.fresh = torch.zeros(0, dtype=torch.float64)
 
-    def add(self, score: torch.Tensor, forced: torch.Tensor, replan: torch.Tensor, step: torch.Tensor) -> None:
+    def add(self, score: torch.Tensor, forced: torch.Tensor, replan: torch.Tensor, step: torch.Tensor,
+            log_score: torch.Tensor, fresh: torch.Tensor) -> None:
+        """One call's decisions; ``step`` is each row's step of its episode, ``fresh`` its plan is one step old."""
         self.scores.append(score[~torch.isnan(score)].detach().to("cpu", torch.float64))
         self.forced += int(forced.sum())
         self.steps += score.numel()
@@ -520,16 +546,19 @@ class _Episode:
         step = step.to("cpu")
         size = int(step.max()) + 1
         if size > self.rows.numel():
-            pad = size - self.rows.numel()
-            self.by_step = torch.cat([self.by_step, torch.zeros(pad, dtype=torch.float64)])
-            self.rows = torch.cat([self.rows, torch.zeros(pad, dtype=torch.float64)])
+            pad = torch.zeros(size - self.rows.numel(), dtype=torch.float64)
+            self.by_step, self.rows = torch.cat([self.by_step, pad]), torch.cat([self.rows, pad])
+            self.fresh_log, self.fresh = torch.cat([self.fresh_log, pad]), torch.cat([self.fresh, pad])
         self.by_step.index_add_(0, step, replan.to("cpu", torch.float64))
         self.rows.index_add_(0, step, torch.ones_like(step, dtype=torch.float64))
+        self.fresh_log.index_add_(0, step, log_score.to("cpu", torch.float64))
+        self.fresh.index_add_(0, step, fresh.to("cpu", torch.float64))
 
     def packed(self) -> dict:
         scores = torch.cat(self.scores) if self.scores else torch.zeros(0, dtype=torch.float64)
         return {"scores": scores, "forced": self.forced, "steps": self.steps, "replans": self.replans,
-                "calls": self.calls, "by_step": self.by_step.clone(), "rows": self.rows.clone()}
+                "calls": self.calls, "by_step": self.by_step.clone(), "rows": self.rows.clone(),
+                "fresh_log": self.fresh_log.clone(), "fresh": self.fresh.clone()}
 
     @classmethod
     def from_packed(cls, packed: dict) -> "_Episode":
@@ -538,6 +567,7 @@ class _Episode:
         episode.forced, episode.steps, episode.replans = packed["forced"], packed["steps"], packed["replans"]
         episode.calls = packed["calls"]
         episode.by_step, episode.rows = packed["by_step"].clone(), packed["rows"].clone()
+        episode.fresh_log, episode.fresh = packed["fresh_log"].clone(), packed["fresh"].clone()
         return episode
 
 
@@ -549,17 +579,30 @@ class _Reference:
         self.forced = sum(e["forced"] for e in episodes)
         self.steps = sum(e["steps"] for e in episodes)
         size = max(e["rows"].numel() for e in episodes)
-        by_step = torch.zeros(size, dtype=torch.float64)
-        rows = torch.zeros(size, dtype=torch.float64)
+        by_step, rows, fresh_log, fresh = (torch.zeros(size, dtype=torch.float64) for _ in range(4))
         for e in episodes:
-            by_step[: e["rows"].numel()] += e["by_step"]
-            rows[: e["rows"].numel()] += e["rows"]
+            k = e["rows"].numel()
+            by_step[:k] += e["by_step"]
+            rows[:k] += e["rows"]
+            fresh_log[:k] += e["fresh_log"]
+            fresh[:k] += e["fresh"]
+        zero = torch.zeros(1, dtype=torch.float64)
+        self._fresh_log = torch.cat([zero, fresh_log.cumsum(0)])
+        self._fresh = torch.cat([zero, fresh.cumsum(0)])
         self.length = size
         mean = by_step / rows.clamp_min(1.0)
         cumulative = torch.cat([torch.zeros(1, dtype=torch.float64), mean.cumsum(0)])
         total = float(cumulative[-1])
         flat = torch.arange(size + 1, dtype=torch.float64) / max(size, 1)
         self._share = cumulative / total if total > 0 else flat
+
+    def fresh_mean_before(self, step: torch.Tensor) -> torch.Tensor:
+        """The mean log score of the reference's fresh plans before episode step ``step`` (all of them where it
+        has none so early)."""
+        step = step.clamp(0, self.length)
+        total, count = self._fresh_log[step], self._fresh[step]
+        overall = self._fresh_log[-1] / self._fresh[-1].clamp_min(1.0)
+        return torch.where(count > 0, total / count.clamp_min(1.0), overall)
 
     def share_before(self, step: torch.Tensor) -> torch.Tensor:
         """The share of an episode's replans that the reference made before episode step ``step`` (``[N]``)."""

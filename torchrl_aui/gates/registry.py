@@ -11,10 +11,11 @@ constructor and names the gate, the parameter and the value it refuses.
 Every gate also takes the parameters of the combinators
 (:mod:`~torchrl_aui.gates.combinators`): ``max_age=k``
 (:class:`~torchrl_aui.gates.MaxAge`), ``warmup=transitions``
-(:class:`~torchrl_aui.gates.Warmup`) and ``budget=rate`` with its options
-``budget_memory``, ``budget_gain``, ``budget_trend`` and ``budget_min_scores`` (:class:`~torchrl_aui.gates.Budget`;
-the gate's threshold is then only where it starts, and may be left out:
-``spread:budget=0.15``). They wrap in that order, the budget outermost.
+(:class:`~torchrl_aui.gates.Warmup`) and ``budget=rate``
+(:class:`~torchrl_aui.gates.Budget`) with its options ``budget_<option>``
+(``budget_gain=5``, ``budget_follow=scores``...). The gate's threshold is
+then only where the budget starts, and may be left out:
+``spread:budget=0.15``. They wrap in that order, the budget outermost.
 """
 from __future__ import annotations
 
@@ -148,7 +149,7 @@ def make_gate(spec: str | tuple[str, dict], **overrides) -> ReplanGate:
 
 
 COMBINATOR_PARAMS = ("max_age", "warmup", "budget", "budget_memory", "budget_gain", "budget_trend",
-                     "budget_min_scores")
+                     "budget_follow", "budget_min_scores")
 """Spec parameters every gate takes: they wrap it in a combinator (:func:`make_gate`)."""
 
 
