@@ -28,7 +28,7 @@ import torch
 from ..analysis import EXP2_COLUMNS, MissingRunsError, exp2_row, paired_episodes
 from ..io import NUMBER, FolderLock, LoadError, read_json
 from ..tasks import get_task
-from ..training import METRICS, train
+from ..training import train
 from .options import PRESET_FIELDS, check_gate_specs, check_seeds, device_field
 from .paper_online import PAPER_ONLINE_COLUMNS, paper_online_row
 from .sweep import SweepRunner
@@ -228,18 +228,22 @@ def read_runs(root: str | os.PathLike, methods: Sequence[str], seeds: Sequence[i
     return runs
 
 
+METRICS_NEEDED = ("iteration", "episode_reward", "steps", "replans", "plan_time", "gate_time", "iteration_time")
+"""The columns of ``metrics.csv`` the report cannot do without (runs of older versions lack some of the others)."""
+
+
 def read_metrics(path: str | os.PathLike) -> list[dict[str, float]]:
     """The rows of a run's ``metrics.csv`` as numbers.
 
     Raises:
-        torchrl_aui.io.LoadError: a column of :data:`~torchrl_aui.training.METRICS`
-            is missing, or a value is not a number; the message names the
-            file and the line.
+        torchrl_aui.io.LoadError: a column of :data:`METRICS_NEEDED` is
+            missing, or a value is not a number; the message names the file
+            and the line.
     """
     path = Path(path)
     with open(path, newline="") as f:
         reader = csv.DictReader(f)
-        missing = [c for c in METRICS if c not in (reader.fieldnames or [])]
+        missing = [c for c in METRICS_NEEDED if c not in (reader.fieldnames or [])]
         if missing:
             raise LoadError(f"run metrics {path}: no column {missing} (it has {reader.fieldnames})")
         rows = []
