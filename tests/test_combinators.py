@@ -239,6 +239,7 @@ def test_a_budgeted_run_resumes_exactly(tmp_path):
     assert len(full.policy.gate.history) == 3  # planner episodes 1-3 closed; the collector's probe call dropped
 
 
+@pytest.mark.filterwarnings("ignore:SharedMemWeightSyncScheme was created without:FutureWarning")
 def test_each_worker_of_a_multiprocess_collector_holds_the_rate():
     from torchrl.collectors import MultiSyncCollector
 
