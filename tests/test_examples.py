@@ -396,3 +396,10 @@ def test_budget_online_compares_budgets_with_nskip_and_pets(tmp_path, capsys):
     kept = tmp_path / "out" / "runs" / "NSKIP2" / "seed1"
     assert (kept / "metrics.csv").exists() and (kept / "decisions.jsonl").exists()
     assert "| SPREAD@0.34,min_scores=3 | 0.34 | 2 |" in capsys.readouterr().out
+    rates = _load_benchmark("budget_rates")
+    runs = str(tmp_path / "runs")
+    figure = rates.main(["--out", str(tmp_path / "rates.png"), "--panel", "tiny", f"{runs}:SPREAD@0.34,min_scores=3",
+                         f"{runs}:NSKIP2"])
+    assert figure.stat().st_size > 0 and rates.rates(tmp_path / "runs", "NSKIP2").shape == (2, 4)
+    with pytest.raises(SystemExit, match="is not FOLDER:LABEL"):
+        rates.main(["--out", str(tmp_path / "x.png"), "--panel", "tiny", "NSKIP2"])
