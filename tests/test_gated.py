@@ -166,6 +166,47 @@ def test_serial_cartpole_collector_with_fut():
     assert gp.counters["plan_model_rows"] > 0
 
 
+# ------------------------------------------------------------ key contract
+@both_planners
+def test_planner_in_keys_declare_the_warm_start(kind):
+    planner = tiny_planner(kind=kind)
+    assert {"observation", K.IS_INIT, K.PLAN_ACTION, K.PLAN_STEP} <= set(planner.in_keys)
+    assert set(planner.state_keys) <= set(planner.in_keys)
+    assert all(K.DEFAULT_KEYS[name] == key for name, key in planner.keys.items())
+    assert all(K.DEFAULT_KEYS[name] == key for name, key in FSA(0.9).keys.items())
+
+
+@both_planners
+def test_sequential_with_preprocessing_in_a_collector_with_renamed_keys(kind):
+    from tensordict.nn import TensorDictModule, TensorDictSequential
+
+    torch.manual_seed(0)
+    gp = GatedPlanner(tiny_planner(still_model(), kind=kind), FSA(0.9).calibrate(torch.linspace(0.0, 0.1, 50)))
+    renamed = {"observation": ("agent", "obs"), "plan_action": ("agent", "plan", "action"),
+               "plan_step": ("agent", "plan", "step"), "obs_loc": ("agent", "plan", "obs", "loc"),
+               "replan": ("agent", "replan"), "score": ("agent", "score"), "steps": ("agent", "steps")}
+    if kind == "icem":
+        renamed["plan_elites"] = ("agent", "plan", "elites")
+    gp.set_keys(**renamed)
+    assert {K.IS_INIT, renamed["plan_action"], renamed["plan_step"]} <= set(gp.planner.in_keys)
+    double = TensorDictModule(lambda obs: 2 * obs, in_keys=["observation"], out_keys=[("agent", "obs")])
+    policy = TensorDictSequential(double, gp)
+    assert "observation" in policy.in_keys and ("agent", "obs") not in policy.in_keys
+    env = gp.prepare_env(ToyEnv())
+    collector = Collector(env, policy, frames_per_batch=40, total_frames=40)
+    batch = next(iter(collector))
+    collector.shutdown()
+    written = set(batch.keys(True, True))
+    assert K.PLAN_ACTION not in written and K.GATE_REPLAN not in written and K.PLAN_STEP not in written
+    plan, step = batch[renamed["plan_action"]], batch[renamed["plan_step"]].squeeze(-1)
+    assert plan.shape == (2, 20, H, A) and torch.equal(batch[("agent", "obs")], 2 * batch["observation"])
+    r, init, since = (batch[renamed["replan"]].squeeze(-1), batch[K.IS_INIT].squeeze(-1),
+                      batch[renamed["steps"]].squeeze(-1))
+    assert r[1].all()
+    assert torch.equal(r[0], init[0] | (since[0] == H))
+    assert torch.equal(batch["action"], plan.gather(2, step[..., None, None].expand(2, 20, 1, A)).squeeze(2))
+
+
 def make_model_small():
     task = get_task("pets_cartpole")
     return ProbabilisticEnsemble(task.obs_dim, task.action_dim, ensemble_size=2, hidden=8, num_layers=1,

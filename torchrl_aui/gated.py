@@ -98,7 +98,7 @@ class GatedPlanner(TensorDictModuleBase):
                 )
         self.planner = planner
         self.gate = gate
-        self._steps_key = GATE_STEPS
+        self._steps_key = K.DEFAULT_KEYS["steps"]
         self._check_compatible()
         if gate.needs_planner:
             bound = getattr(gate, "planner", None)
@@ -113,6 +113,8 @@ class GatedPlanner(TensorDictModuleBase):
 
     # ------------------------------------------------------------------ keys
     def _check_compatible(self) -> None:
+        """What the shared key names cannot guarantee: a planner and a gate renamed apart, and a gate
+        reading an entry that this planner does not write."""
         pkeys, gkeys = self.planner.keys, self.gate.keys
         for name in self.gate.used_key_names:
             if name in pkeys and pkeys[name] != gkeys[name]:
@@ -161,8 +163,7 @@ class GatedPlanner(TensorDictModuleBase):
 
     @property
     def in_keys(self) -> list[NestedKey]:
-        return list(dict.fromkeys(list(self.planner.in_keys) + list(self.gate.in_keys)
-                                  + [self.planner.keys["plan_action"], self.planner.keys["plan_step"]]))
+        return list(dict.fromkeys(list(self.planner.in_keys) + list(self.gate.in_keys)))
 
     @property
     def out_keys(self) -> list[NestedKey]:

@@ -3,7 +3,7 @@
 One gate per file; all share :class:`ReplanGate`'s rules and key contract.
 See ``docs/gates.md`` for the semantics and how to add a gate.
 """
-from .base import DEFAULT_GATE_KEYS, GateDecision, ReplanGate
+from .base import GATE_KEY_NAMES, GateDecision, ReplanGate
 from .bicho import BICHO
 from .calibrate import pooled_threshold, threshold_for_rate
 from .cb import CB
@@ -17,7 +17,7 @@ from .spread import Spread
 from .registry import GATES, gate_label, make_gate, parse_gate_spec, register_gate
 
 __all__ = [
-    "DEFAULT_GATE_KEYS",
+    "GATE_KEY_NAMES",
     "GateDecision",
     "ReplanGate",
     "NSkip",

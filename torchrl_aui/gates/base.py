@@ -25,27 +25,14 @@ from torchrl.data import TensorSpec
 
 from .. import keys as K
 
-__all__ = ["GateDecision", "ReplanGate", "DEFAULT_GATE_KEYS"]
+__all__ = ["GateDecision", "ReplanGate", "GATE_KEY_NAMES"]
 
-DEFAULT_GATE_KEYS: dict[str, NestedKey] = {
-    "observation": K.OBSERVATION,
-    "is_init": K.IS_INIT,
-    "plan_action": K.PLAN_ACTION,
-    "plan_step": K.PLAN_STEP,
-    "obs_loc": K.PLAN_OBS_LOC,
-    "obs_scale": K.PLAN_OBS_SCALE,
-    "obs_epistemic": K.PLAN_OBS_EPISTEMIC,
-    "obs_model_scale": K.PLAN_OBS_MODEL_SCALE,
-    "reward_loc": K.PLAN_REWARD_LOC,
-    "reward_scale": K.PLAN_REWARD_SCALE,
-    "replan": K.GATE_REPLAN,
-    "score": K.GATE_SCORE,
-    "episode_steps": K.GATE_EPISODE_STEPS,
-    "episode_replans": K.GATE_EPISODE_REPLANS,
-    "episode_fresh_log": K.GATE_EPISODE_FRESH_LOG,
-    "episode_fresh": K.GATE_EPISODE_FRESH,
-}
-"""Names a gate's keys go by in :meth:`ReplanGate.set_keys`, with their defaults."""
+GATE_KEY_NAMES: tuple[str, ...] = (
+    "observation", "is_init", "plan_action", "plan_step", "obs_loc", "obs_scale", "obs_epistemic", "obs_model_scale",
+    "reward_loc", "reward_scale", "replan", "score", "episode_steps", "episode_replans", "episode_fresh_log",
+    "episode_fresh",
+)
+"""The names of :data:`torchrl_aui.keys.DEFAULT_KEYS` a gate may read or write, for :meth:`ReplanGate.set_keys`."""
 
 _PER_STEP = ("plan_action", "obs_loc", "obs_scale", "obs_epistemic", "obs_model_scale", "reward_loc", "reward_scale")
 
@@ -148,7 +135,7 @@ class ReplanGate(TensorDictModuleBase):
 
     def __init__(self):
         super().__init__()
-        self._keys = dict(DEFAULT_GATE_KEYS)
+        self._keys = K.default_keys(*GATE_KEY_NAMES)
         self.reset_counters()
 
     # ----------------------------------------------------------- combinators

@@ -22,19 +22,7 @@ from .model_env import EnsembleModelEnv
 
 __all__ = ["EnsemblePlannerBase", "check_finite_observation"]
 
-_PLAN_KEYS = {
-    "observation": K.OBSERVATION,
-    "is_init": K.IS_INIT,
-    "plan_action": K.PLAN_ACTION,
-    "plan_step": K.PLAN_STEP,
-    "obs_loc": K.PLAN_OBS_LOC,
-    "obs_scale": K.PLAN_OBS_SCALE,
-    "obs_epistemic": K.PLAN_OBS_EPISTEMIC,
-    "obs_aleatoric": K.PLAN_OBS_ALEATORIC,
-    "obs_model_scale": K.PLAN_OBS_MODEL_SCALE,
-    "reward_loc": K.PLAN_REWARD_LOC,
-    "reward_scale": K.PLAN_REWARD_SCALE,
-}
+_READ = ("observation", "is_init", "plan_action", "plan_step")
 _WRITTEN = ("plan_action", "plan_step", "obs_loc", "obs_scale", "obs_epistemic", "obs_aleatoric",
             "obs_model_scale", "reward_loc", "reward_scale")
 
@@ -98,12 +86,12 @@ class EnsemblePlannerBase(MPCPlannerBase):
         warm_start: shift the previous plan instead of cold-starting.
         action_key: where the first action goes.
         device: moves ``env`` (in place: its specs and ensemble) there.
-        extra_keys: names and default keys of planner-specific entries
-            (stored between steps like the plan).
+        extra_keys: names (in :data:`torchrl_aui.keys.DEFAULT_KEYS`) of
+            planner-specific entries, stored between steps like the plan.
     """
 
     def __init__(self, env: EnsembleModelEnv, planning_horizon: int, *, warm_start: bool = True,
-                 action_key: NestedKey = K.ACTION, device=None, extra_keys: dict | None = None):
+                 action_key: NestedKey = K.ACTION, device=None, extra_keys: tuple[str, ...] = ()):
         owner = type(self).__name__
         if not isinstance(env, EnsembleModelEnv):
             raise TypeError(f"{owner} needs an EnsembleModelEnv, got {type(env).__name__}")
@@ -113,8 +101,8 @@ class EnsemblePlannerBase(MPCPlannerBase):
         super().__init__(env, action_key=action_key)
         self.horizon = planning_horizon
         self.warm_start = warm_start
-        self._extra = tuple(extra_keys or ())
-        self._keys = {**_PLAN_KEYS, **(extra_keys or {})}
+        self._extra = tuple(extra_keys)
+        self._keys = K.default_keys(*_READ, *_WRITTEN, *self._extra)
         self._update_io_keys()
         self.reset_counters()
         self._warned_nonfinite = False
@@ -144,7 +132,7 @@ class EnsemblePlannerBase(MPCPlannerBase):
         return [self._keys["plan_action"], self._keys["plan_step"], *(self._keys[k] for k in self._extra)]
 
     def _update_io_keys(self):
-        self.in_keys = [self._keys["observation"]]
+        self.in_keys = list(dict.fromkeys([self._keys[k] for k in _READ] + self.state_keys))
         self.out_keys = [self.action_key] + [self._keys[k] for k in _WRITTEN + self._extra]
 
     # ------------------------------------------------------------ components

@@ -30,10 +30,11 @@ class CEMPlanner(EnsemblePlannerBase):
     and reward distributions that the replanning gates read (keys in
     :mod:`torchrl_aui.keys`). Rows in a batch are planned independently.
 
-    ``in_keys`` lists only the observation, the one required input; the
-    warm-start entries (``is_init`` and the stored plan and step) are read
-    when present, so a wrapper that selects inputs must keep them (as
-    :class:`~torchrl_aui.gated.GatedPlanner` does).
+    ``in_keys`` are the observation and the warm-start entries: ``is_init``,
+    the stored plan and its step. Only the observation is required; the
+    others are read when present (the primer of
+    :meth:`make_tensordict_primer` provides them), so a wrapper that selects
+    the inputs by ``in_keys`` keeps the warm start.
 
     Non-finite values: a particle whose imagined return is NaN or inf (a
     diverging or NaN-poisoned ensemble member, a reward that is not finite)

@@ -14,7 +14,7 @@ from .model_env import EnsembleModelEnv
 
 __all__ = ["ICEMPlanner", "colored_noise", "PLAN_ELITES"]
 
-PLAN_ELITES: NestedKey = ("plan", "elites")
+PLAN_ELITES: NestedKey = K.PLAN_ELITES
 """Default key of the elites :class:`ICEMPlanner` keeps for its next plan, ``[*B, k, H, A]``."""
 
 
@@ -165,7 +165,7 @@ class ICEMPlanner(EnsemblePlannerBase):
         check_sizes(type(self).__name__, planning_horizon, population, elites, iterations, alpha)
         _check_icem(decay, keep_elites, noise_beta, execute_best)
         super().__init__(env, planning_horizon, warm_start=warm_start, action_key=action_key, device=device,
-                         extra_keys={"plan_elites": PLAN_ELITES})
+                         extra_keys=("plan_elites",))
         self.population, self.elites, self.iterations, self.alpha = population, elites, iterations, alpha
         self.decay, self.keep_elites, self.noise_beta = float(decay), float(keep_elites), float(noise_beta)
         self.execute_best = execute_best
