@@ -132,9 +132,10 @@ def row_of(task: str, label: str, runs: dict[int, dict], methods: dict, episodes
     for key in ("diff_vs_nskip", "diff_ci_low", "diff_ci_high", "seed_ci_low", "seed_ci_high"):
         out[key] = ""
     if nskip in methods and "@" in label:
-        other = {s: methods[nskip][s]["rows"][: episodes + 1] for s in seeds if s in methods[nskip]}
+        other = {s: methods[nskip][s]["rows"][: episodes + 1] for s in seeds
+                 if s in methods[nskip] and len(methods[nskip][s]["rows"]) > episodes}
         first = episodes // 2 + 1
-        paired = paired_episodes(rows, other, first=first)
+        paired = paired_episodes({s: rows[s] for s in other}, other, first=first)
         per_seed = [float(np.mean([rows[s][k]["episode_reward"] - other[s][k]["episode_reward"]
                                    for k in range(first, episodes + 1)])) for s in seeds if s in other]
         out.update(diff_vs_nskip=paired["diff_mean"], diff_ci_low=paired["diff_ci_low"],
