@@ -56,7 +56,7 @@ from torchrl_aui.planners import imagine  # noqa: E402
 _imagine_module = importlib.import_module("torchrl_aui.planners.imagine")
 # the rollout draws its particle noise inside the compiled graph: eager's generator keeps the two comparable
 torch._inductor.config.fallback_random = True
-from torchrl_aui.tasks.base import get_task  # noqa: E402
+from torchrl_aui.tasks.task import get_task  # noqa: E402
 
 
 def _timed(fn) -> tuple[float, float]:

@@ -21,7 +21,7 @@ from pathlib import Path
 
 import torch
 
-from torchrl_aui.plotting import plot_rewards
+from torchrl_aui.viz.curves import plot_rewards
 from torchrl_aui.training import train
 
 

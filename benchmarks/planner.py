@@ -54,8 +54,8 @@ from torchrl_aui.factory import make_model, make_planner
 from torchrl_aui.planners import CEMPlanner, EnsembleModelEnv, imagine
 from torchrl_aui.experiments import parse_overrides
 from torchrl_aui.experiments.options import PLANNER_FIELDS
-from torchrl_aui.planners import base as base_module
-from torchrl_aui.tasks.base import get_task
+from torchrl_aui.planners import ensemble_planner as base_module
+from torchrl_aui.tasks.task import get_task
 
 DEFAULT_REPS = {"cpu": 15, "paper": 2}
 ICEM_SIZES = {"planner": "icem", "population": 100, "elites": 10, "iterations": 3, "decay": 1.25,

@@ -18,7 +18,7 @@ from pathlib import Path
 from torchrl_aui.experiments import (PLANNER_FIELDS, parse_overrides, plan_against_reality, plan_figure_name, pretrained,
                                      score_threshold)
 from torchrl_aui.gates import gate_label, make_gate
-from torchrl_aui.plan_figure import plot_plan_overview
+from torchrl_aui.viz.plans import plot_plan_overview
 
 
 def build_parser() -> argparse.ArgumentParser:

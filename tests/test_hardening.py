@@ -21,7 +21,7 @@ from torchrl_aui.io import LoadError, append_jsonl, load_file, read_json, read_j
 from torchrl_aui.models import ProbabilisticEnsemble
 from torchrl_aui.planners import CEMPlanner, EnsembleModelEnv, imagine
 from torchrl_aui.tasks import Task, make_env, register_task
-from torchrl_aui.tasks.base import check_task_horizon, env_episode_length
+from torchrl_aui.tasks.task import check_task_horizon, env_episode_length
 from torchrl_aui.training import CheckpointError, load_checkpoint, save_checkpoint, train
 from torchrl_aui.training.online import METRICS
 

@@ -12,8 +12,7 @@ ROOT = Path(__file__).resolve().parents[1] / "torchrl_aui"
 # (and its own component). Siblings of one rank must not import each other.
 LAYERS = {
     "keys": 0, "io": 0, "processing": 0,
-    "analysis": 1, "plotting": 1, "plan_figure": 1,
-    "video": 1,
+    "analysis": 1, "viz": 1,
     "models": 2, "tasks": 2,
     "planners": 3,
     "gates": 4,
@@ -112,3 +111,19 @@ def test_no_gate_is_special_cased_outside_the_gates_package(path):
             if len(keys & names) >= 2:
                 found.append(f"line {node.lineno}: a dict keyed by gate names {sorted(keys & names)}")
     assert not found, f"{path.relative_to(ROOT.parent)}: " + "; ".join(found)
+
+
+def test_no_two_modules_share_a_file_name():
+    names = [p.name for p in MODULES if p.name != "__init__.py"]
+    assert sorted({n for n in names if names.count(n) > 1}) == []
+
+
+def test_benchmarks_define_no_gate():
+    import torchrl_aui.gates as G
+
+    bases = {n for n in G.__all__ if isinstance(getattr(G, n), type) and issubclass(getattr(G, n), G.ReplanGate)}
+    assert {"ReplanGate", "GateWrapper", "Spread"} <= bases
+    found = [f"{path.name}:{node.name}" for path in sorted((ROOT.parent / "benchmarks").glob("*.py"))
+             for node in ast.walk(ast.parse(path.read_text()))
+             if isinstance(node, ast.ClassDef) and {ast.unparse(b).rpartition(".")[2] for b in node.bases} & bases]
+    assert found == [], "gates belong in torchrl_aui/gates"

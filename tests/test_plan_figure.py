@@ -13,7 +13,7 @@ from torchrl_aui.experiments import (RngTape, episode_rollout, plan_against_real
                                      run_episode)
 from torchrl_aui.gates import make_gate
 from torchrl_aui.gates.projection import gaussian_kl
-from torchrl_aui.plan_figure import (PROJECTION_KEYS, PROJECTION_OBS_LOC, PROJECTION_OBS_MODEL_SCALE,
+from torchrl_aui.viz.plans import (PROJECTION_KEYS, PROJECTION_OBS_LOC, PROJECTION_OBS_MODEL_SCALE,
                                      PROJECTION_OBS_SCALE, PROJECTION_REWARD_LOC, PROJECTION_REWARD_SCALE,
                                      PROJECTION_SCORE, PROJECTION_STEP, TASK_DIMS, default_dims, episode_plans,
                                      plot_plan_against_reality, plot_plan_overview)

@@ -10,7 +10,8 @@ import pytest
 import torch
 from torchrl.envs.utils import check_env_specs, step_mdp
 
-from torchrl_aui.tasks import Task, base, get_task, list_tasks, make_env
+from torchrl_aui.tasks import Task, get_task, list_tasks, make_env
+from torchrl_aui.tasks import task as task_module
 from torchrl_aui.tasks.adapters import (
     dmc_cheetah_speed,
     inverted_pendulum_termination,
@@ -280,6 +281,6 @@ def test_docs_registration_snippet_runs(monkeypatch):
     text = (Path(__file__).resolve().parents[1] / "docs" / "tasks.md").read_text()
     section = text.split("## Registering your own task", 1)[1]
     snippet = re.search(r"```python\n(.*?)```", section, re.S).group(1)
-    monkeypatch.setattr(base, "_REGISTRY", dict(base._REGISTRY))
+    monkeypatch.setattr(task_module, "_REGISTRY", dict(task_module._REGISTRY))
     exec(compile(snippet, "docs/tasks.md", "exec"), {})
     assert "my_pendulum" in list_tasks()

@@ -23,7 +23,7 @@ import torchrl_aui
 from torchrl_aui.cli import build_parser
 from torchrl_aui.gates import GATES, gate_label, make_gate
 from torchrl_aui.tasks import get_task
-from torchrl_aui.tasks.base import _REGISTRY
+from torchrl_aui.tasks.task import _REGISTRY
 
 TUTORIALS = ROOT / "docs" / "tutorials"
 API = ROOT / "docs" / "api"

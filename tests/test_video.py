@@ -1,4 +1,4 @@
-"""Episode videos (torchrl_aui.video): replan marks, GIF/mp4 files, the trainer's video hook, Experiment I videos.
+"""Episode videos (torchrl_aui.viz.video): replan marks, GIF/mp4 files, the trainer's video hook, Experiment I videos.
 
 Most tests render a "painted" tiny task (the test Point1D with a ``render()``
 drawing its state), so they need no OpenGL; the ``render`` tests draw real
@@ -26,7 +26,7 @@ from torchrl_aui.io import read_jsonl
 from torchrl_aui.tasks import make_env, register_task
 from torchrl_aui.training import load_checkpoint, train
 from torchrl_aui.training.hooks import EpisodeVideo, RunContext
-from torchrl_aui.video import (REPLAN_COLOUR, Clip, FrameCapture, contact_sheet, default_formats, log_clip,
+from torchrl_aui.viz.video import (REPLAN_COLOUR, Clip, FrameCapture, contact_sheet, default_formats, log_clip,
                                mark_frames, mp4_available, read_video, record_episode, record_rollout, video_name,
                                video_paths, write_clip, write_video)
 
@@ -131,7 +131,7 @@ def test_mp4_written_and_read_back(tmp_path):
 
 
 def test_gif_without_the_video_extra(monkeypatch, tmp_path):
-    import torchrl_aui.video as video
+    import torchrl_aui.viz.video as video
 
     monkeypatch.setattr(video, "mp4_available", lambda: False)
     assert video.default_formats() == ("gif",)

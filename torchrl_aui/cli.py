@@ -136,7 +136,7 @@ def report_arguments(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
 
 
 def _train(args) -> None:
-    from .plotting import plot_rewards
+    from .viz.curves import plot_rewards
     from .training import train
 
     get_task(args.task)

@@ -5,7 +5,7 @@ from .models.ensemble import ProbabilisticEnsemble
 from .planners.cem import CEMPlanner
 from .planners.icem import ICEMPlanner
 from .planners.model_env import EnsembleModelEnv
-from .tasks.base import Preset, Task, get_task
+from .tasks.task import Preset, Task, get_task
 
 __all__ = ["make_model", "make_planner"]
 

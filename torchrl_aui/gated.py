@@ -11,7 +11,7 @@ from torchrl.envs import EnvBase, TransformedEnv
 from torchrl.envs.transforms import Compose, InitTracker, TensorDictPrimer
 
 from . import keys as K
-from .gates.base import ReplanGate
+from .gates.gate import ReplanGate
 from .planners.cem import check_finite_observation
 
 __all__ = ["GatedPlanner", "GATE_STEPS"]

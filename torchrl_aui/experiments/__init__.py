@@ -18,7 +18,7 @@ from .exp1 import (BURN_IN, EPISODE_KEY, EPISODE_SCHEMA, TABLE_COLUMNS, Exp1Resu
 from .options import (PLANNER_FIELDS, PRESET_FIELDS, check_gate_list, check_gate_specs, check_log_planner, check_planner,
                       check_seeds, device_field, parse_overrides, parse_planner)
 from .pretrained import Pretrained, pretrained, pretrained_gate
-from .plan_figure import (RngTape, episode_rollout, plan_against_reality, plan_figure_name, reproject,
+from .replay import (RngTape, episode_rollout, plan_against_reality, plan_figure_name, reproject,
                           score_threshold)
 from .paper import PAPER, PAPER_COLUMNS, SWEEPS
 

@@ -14,7 +14,7 @@ or on worker processes or a Ray cluster). It writes to ``out``:
   ``gate_scores.png`` (:func:`write_figures`);
 * with ``video_seeds``, ``videos/<label>_seed<k>.mp4`` (``.gif`` without the
   ``video`` extra): the episodes of those seeds, each step where the gate
-  replans marked (:mod:`torchrl_aui.video`).
+  replans marked (:mod:`torchrl_aui.viz.video`).
 
 An episode of seed ``k`` runs on env seed ``10000 + k`` with torch seeded by
 ``k``. Before it, its gate learns from the pre-trained model through the
@@ -69,7 +69,7 @@ from ..gated import GatedPlanner
 from ..gates import GATES, gate_label, parse_gate_spec
 from ..io import NUMBER, FolderLock, read_jsonl
 from ..tasks import make_env
-from ..video import FrameCapture, video_name, video_paths, write_clip
+from ..viz.video import FrameCapture, video_name, video_paths, write_clip
 from .options import check_gate_specs, check_log_planner, check_planner, check_seeds, device_field
 from .paper import PAPER, PAPER_COLUMNS, SWEEPS
 from .pretrained import pretrained, pretrained_gate
@@ -105,7 +105,7 @@ def run_episode(job: Mapping[str, Any]) -> dict:
             optionally ``"planner"``, planner-size overrides
             (:func:`check_planner`), and ``"video"``, a file (``.mp4``,
             ``.gif``) or a stem (the suffix of
-            :func:`~torchrl_aui.video.default_formats` is added) to record
+            :func:`~torchrl_aui.viz.video.default_formats` is added) to record
             the episode to, its replans marked. The env then renders every
             frame (``render_mode="rgb_array"``); rendering draws no random
             number, so the episode is the same as without, but ``wall``

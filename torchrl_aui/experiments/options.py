@@ -9,7 +9,7 @@ from typing import Any, Iterable, Mapping, Sequence
 from ..gates import gate_label, make_gate
 from ..gates.registry import parse_value
 from ..io import read_jsonl
-from ..tasks.base import PLANNERS, Preset
+from ..tasks.task import PLANNERS, Preset
 
 __all__ = ["PLANNER_FIELDS", "PRESET_FIELDS", "check_planner", "parse_planner", "parse_overrides",
            "check_log_planner", "check_seeds", "check_gate_list", "check_gate_specs", "device_field"]
@@ -80,7 +80,7 @@ def check_planner(planner: Mapping[str, Any] | None) -> dict:
 
     Raises:
         ValueError: a field that is not a planner field, ``planner`` not a
-            planner's name (:data:`~torchrl_aui.tasks.base.PLANNERS`),
+            planner's name (:data:`~torchrl_aui.tasks.task.PLANNERS`),
             ``execute_best`` not a boolean, or another value that is not a
             number.
 

@@ -3,7 +3,7 @@
 One gate per file; all share :class:`ReplanGate`'s rules and key contract.
 See ``docs/gates.md`` for the semantics and how to add a gate.
 """
-from .base import GATE_KEY_NAMES, GateDecision, ReplanGate
+from .gate import GATE_KEY_NAMES, GateDecision, ReplanGate
 from .bicho import BICHO
 from .calibrate import pooled_threshold, threshold_for_rate
 from .cb import CB

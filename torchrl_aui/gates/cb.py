@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import torch
 
-from .base import ReplanGate, check_nonnegative, level_label
+from .gate import ReplanGate, check_nonnegative, level_label
 
 __all__ = ["CB"]
 

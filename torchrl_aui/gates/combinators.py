@@ -17,7 +17,7 @@ from tensordict import TensorDictBase
 
 from torchrl.data import Unbounded
 
-from .base import GateDecision, ReplanGate, check_optional_count
+from .gate import GateDecision, ReplanGate, check_optional_count
 
 __all__ = ["GateWrapper", "MaxAge", "Warmup", "Probe", "Budget"]
 

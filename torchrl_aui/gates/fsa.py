@@ -4,7 +4,7 @@ from __future__ import annotations
 import torch
 from tensordict import TensorDictBase
 
-from .base import ReplanGate, check_nonnegative, check_optional_count, level_label
+from .gate import ReplanGate, check_nonnegative, check_optional_count, level_label
 
 __all__ = ["FSA"]
 

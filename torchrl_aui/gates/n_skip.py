@@ -6,7 +6,7 @@ import numbers
 
 import torch
 
-from .base import ReplanGate
+from .gate import ReplanGate
 
 __all__ = ["NSkip"]
 

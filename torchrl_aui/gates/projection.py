@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import torch
 
 from ..planners.imagine import Imagination, check_particles, imagine
-from .base import ReplanGate, check_nonnegative, check_optional_count, gather_steps
+from .gate import ReplanGate, check_nonnegative, check_optional_count, gather_steps
 
 __all__ = ["ProjectionGate", "KLProjectionGate", "Window", "gaussian_kl", "REDUCTIONS", "ALIGNMENTS", "WINDOWS",
            "DIRECTIONS", "FLOORS"]

@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import inspect
 
-from .base import ReplanGate
+from .gate import ReplanGate
 from .bicho import BICHO
 from .combinators import Budget, GateWrapper, MaxAge, Warmup
 from .cb import CB

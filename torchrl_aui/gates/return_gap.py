@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import torch
 
-from .base import gather_steps
+from .gate import gather_steps
 from .projection import ProjectionGate, _choice
 
 __all__ = ["ReturnGap", "REFERENCES"]

@@ -1,7 +1,7 @@
 """Spread: trust the plan while its own imagined future stays certain."""
 from __future__ import annotations
 
-from .base import ReplanGate, check_nonnegative, level_label
+from .gate import ReplanGate, check_nonnegative, level_label
 
 __all__ = ["Spread"]
 

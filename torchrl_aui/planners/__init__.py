@@ -1,4 +1,4 @@
-from .base import EnsemblePlannerBase
+from .ensemble_planner import EnsemblePlannerBase
 from .cem import CEMPlanner
 from .icem import PLAN_ELITES, ICEMPlanner, colored_noise
 from .imagine import Imagination, imagine

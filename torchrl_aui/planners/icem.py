@@ -9,7 +9,7 @@ from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
 
 from .. import keys as K
-from .base import EnsemblePlannerBase, check_sizes
+from .ensemble_planner import EnsemblePlannerBase, check_sizes
 from .model_env import EnsembleModelEnv
 
 __all__ = ["ICEMPlanner", "colored_noise", "PLAN_ELITES"]

@@ -18,7 +18,7 @@ from torchrl.envs import CatTensors, Compose, DoubleToFloat, GymWrapper, Transfo
 
 from . import halfcheetah as _hc
 from ._mujoco import gym_env_factory
-from .base import PETS_DECAYS_3X200, PETS_DECAYS_3X500, Preset, Task, register_task
+from .task import PETS_DECAYS_3X200, PETS_DECAYS_3X500, Preset, Task, register_task
 
 __all__ = [
     "tolerance",

@@ -5,7 +5,7 @@ import numpy as np
 import torch
 
 from ._mujoco import PetsMujocoEnv, gym_env_factory
-from .base import PETS_DECAYS_3X500, Preset, Task, register_task
+from .task import PETS_DECAYS_3X500, Preset, Task, register_task
 
 POLE_LENGTH = 0.6
 ENV_ID = "torchrl_aui/PetsCartpole-v0"

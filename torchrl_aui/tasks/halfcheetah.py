@@ -5,7 +5,7 @@ import numpy as np
 import torch
 
 from ._mujoco import PetsMujocoEnv, gym_env_factory, gymnasium_asset_path
-from .base import DECAYS_3X200, PETS_DECAYS_4X200, Preset, Task, register_task
+from .task import DECAYS_3X200, PETS_DECAYS_4X200, Preset, Task, register_task
 
 ENV_ID = "torchrl_aui/PetsHalfCheetah-v0"
 CTRL_COST = 0.1

@@ -6,7 +6,7 @@ import numpy as np
 import torch
 
 from ._mujoco import PetsMujocoEnv, gym_env_factory, gymnasium_asset_path
-from .base import PETS_DECAYS_3X200, Preset, Task, register_task
+from .task import PETS_DECAYS_3X200, Preset, Task, register_task
 
 ENV_ID = "torchrl_aui/PetsPusher-v0"
 GOAL = (0.45, -0.05, -0.323)

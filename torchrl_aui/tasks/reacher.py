@@ -5,7 +5,7 @@ import numpy as np
 import torch
 
 from ._mujoco import PetsMujocoEnv, gym_env_factory
-from .base import DECAYS_3X200, PETS_DECAYS_4X200, Preset, Task, register_task
+from .task import DECAYS_3X200, PETS_DECAYS_4X200, Preset, Task, register_task
 
 ENV_ID = "torchrl_aui/PetsReacher3D-v0"
 TARGET_HOME = (0.55, 0.0, -0.15)

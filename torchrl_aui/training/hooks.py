@@ -56,8 +56,8 @@ from ..analysis import prediction_errors
 from ..keys import GATE_REPLAN
 from ..gates import ReplanGate
 from ..models.train import BootstrapBatches, evaluate, split_holdout
-from ..tasks.base import Preset
-from ..video import FrameCapture, log_clip, write_clip
+from ..tasks.task import Preset
+from ..viz.video import FrameCapture, log_clip, write_clip
 from .checkpoint import CheckpointError, save_checkpoint, td_from_plain, td_to_plain
 
 __all__ = [
@@ -373,15 +373,15 @@ class EpisodeMetrics(RunHook):
 
 
 class EpisodeVideo(RunHook):
-    """Records chosen episodes of the run as videos, the gate's replans marked (:mod:`torchrl_aui.video`).
+    """Records chosen episodes of the run as videos, the gate's replans marked (:mod:`torchrl_aui.viz.video`).
 
-    :meth:`register` appends a :class:`~torchrl_aui.video.FrameCapture`,
+    :meth:`register` appends a :class:`~torchrl_aui.viz.video.FrameCapture`,
     switched off, to the env, which must render (``train(video=...)`` builds
     the collector's env with ``render_mode="rgb_array"``). The capture is on
     only during the episodes that :meth:`wants`; after each, its video goes to
-    ``directory/iteration<NNN>.<format>`` (:func:`~torchrl_aui.video.write_clip`,
+    ``directory/iteration<NNN>.<format>`` (:func:`~torchrl_aui.viz.video.write_clip`,
     one file per format) and the path to :attr:`paths`. With ``log_video`` the
-    trainer's TorchRL logger gets it too (:func:`~torchrl_aui.video.log_clip`:
+    trainer's TorchRL logger gets it too (:func:`~torchrl_aui.viz.video.log_clip`:
     a ``torchrl.record.VideoRecorder``, tag ``"episode"``, step the
     iteration). The random episode (iteration 0) gets no marks.
 
@@ -400,8 +400,8 @@ class EpisodeVideo(RunHook):
         last: the run's last iteration, recorded whatever ``k``; ``None``: none.
         fps: frames per second of the videos (default: the env's ``render_fps``).
         formats: file formats, ``"mp4"``, ``"gif"`` (default
-            :func:`~torchrl_aui.video.default_formats`).
-        mark_replans: draw the marks of :func:`~torchrl_aui.video.mark_frames`.
+            :func:`~torchrl_aui.viz.video.default_formats`).
+        mark_replans: draw the marks of :func:`~torchrl_aui.viz.video.mark_frames`.
         log_video: also send each video to the trainer's logger.
         env: the env to record; ``None``: the trainer's collector env, taken in :meth:`register`.
     """

@@ -30,7 +30,7 @@ from ..gates.registry import describe_gate
 from ..io import FolderLock, provenance
 from ..models.train import EnsembleNLLLoss
 from ..planners.cem import CEMPlanner
-from ..tasks.base import Preset, Task, check_task_horizon, get_task, make_env
+from ..tasks.task import Preset, Task, check_task_horizon, get_task, make_env
 from .accounting import StepTimer
 from .checkpoint import CheckpointError, load_checkpoint, td_from_plain
 from .hooks import (
@@ -122,7 +122,7 @@ def train(
             repeats). Their ``state_dict()`` is saved in every checkpoint
             and restored on resume.
         video: record episodes as videos in ``out_dir/videos/iteration<NNN>.mp4``
-            (``.gif`` without the ``video`` extra; :mod:`torchrl_aui.video`), each
+            (``.gif`` without the ``video`` extra; :mod:`torchrl_aui.viz.video`), each
             step where the gate replans marked: an int ``k`` records every
             ``k``-th planner episode (iterations ``k``, ``2k``, ...) and the
             last one; a list records those iterations (0: the random episode).

@@ -52,7 +52,7 @@ from tensordict import TensorDictBase
 from torchrl.envs import Compose, EnvBase, TransformedEnv
 from torchrl.envs.transforms import Transform
 
-from . import keys as K
+from .. import keys as K
 
 __all__ = [
     "REPLAN_COLOUR", "VIDEO_FORMATS", "Clip", "FrameCapture", "contact_sheet", "default_formats", "env_fps",

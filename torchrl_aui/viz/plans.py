@@ -49,7 +49,7 @@ from typing import Mapping, Sequence
 import torch
 from tensordict.utils import NestedKey
 
-from . import keys as K
+from .. import keys as K
 
 __all__ = [
     "TASK_DIMS", "PROJECTION_STEP", "PROJECTION_OBS_LOC", "PROJECTION_OBS_SCALE", "PROJECTION_OBS_MODEL_SCALE",

@@ -6,13 +6,13 @@ runs it (same model, planner sizes, gate learnt through
 :func:`~torchrl_aui.experiments.pretrained_gate`, env seed ``10000 + seed``,
 torch seeded by ``seed``, one torch thread), so it earns the same reward, and
 returns the rollout with the figure of
-:func:`torchrl_aui.plan_figure.plot_plan_against_reality`.
+:func:`torchrl_aui.viz.plans.plot_plan_against_reality`.
 
 The projection gates (FUT, BICHO, ReturnGap) do not write their
 re-projections to the tensordict. :func:`reproject` recomputes them after the
 episode from the gate and the plans the rollout holds, at the steps where the
 gate was consulted, and writes them under the optional
-``("gate", "projection", ...)`` keys (:data:`~torchrl_aui.plan_figure.PROJECTION_KEYS`).
+``("gate", "projection", ...)`` keys (:data:`~torchrl_aui.viz.plans.PROJECTION_KEYS`).
 It draws the projection's particles afresh unless it is given the torch RNG
 state of each step, which :class:`RngTape` records during the episode (a
 forward pre-hook on the :class:`~torchrl_aui.gated.GatedPlanner`; it neither
@@ -43,8 +43,8 @@ from .. import keys as K
 from ..factory import make_planner
 from ..gated import GatedPlanner
 from ..gates import gate_label
-from ..gates.base import gather_steps
-from ..plan_figure import (PROJECTION_OBS_LOC, PROJECTION_OBS_MODEL_SCALE, PROJECTION_OBS_SCALE,
+from ..gates.gate import gather_steps
+from ..viz.plans import (PROJECTION_OBS_LOC, PROJECTION_OBS_MODEL_SCALE, PROJECTION_OBS_SCALE,
                            PROJECTION_REWARD_LOC, PROJECTION_REWARD_SCALE, PROJECTION_SCORE, PROJECTION_STEP,
                            default_dims, plot_plan_against_reality)
 from ..tasks import make_env
@@ -98,7 +98,7 @@ def reproject(rollout: TensorDictBase, gate, *, rng_states: Sequence | None = No
     ``observation[t]``. The remaining actions over the gate's window (as
     :class:`~torchrl_aui.gates.ProjectionGate` chooses it) are re-projected
     through ``gate.project`` and the gate's score recomputed with
-    ``gate.trust``. Written: :data:`~torchrl_aui.plan_figure.PROJECTION_KEYS`,
+    ``gate.trust``. Written: :data:`~torchrl_aui.viz.plans.PROJECTION_KEYS`,
     padded with NaN to ``min(lookahead, H)`` steps (``step`` -1 where not
     judged).
 
@@ -242,7 +242,7 @@ def plan_against_reality(checkpoint: str | os.PathLike, spec: str, seed: int, *,
         out: a folder (the figure is saved there as :func:`plan_figure_name`
             names it) or a ``.png`` path; None: not saved.
         dims, dim_names: the state dims drawn; default the task's
-            (:data:`~torchrl_aui.plan_figure.TASK_DIMS`) or the first two.
+            (:data:`~torchrl_aui.viz.plans.TASK_DIMS`) or the first two.
         reprojections: recompute and draw a projection gate's re-projections
             (:func:`reproject`, replayed exactly).
         xlim: the time range shown.
