@@ -32,7 +32,7 @@ task's rows of ``--csv``:
 
 Writes ``table.md``, ``budget_online.png`` (rate and reward by episode) and
 ``provenance.json`` (this machine's CPU and package versions) to ``--out``;
-with ``--keep-runs``, a copy of every reported run's ``metrics.csv``,
+with ``--keep-runs``, a copy of every reported (finished) run's ``metrics.csv``,
 ``decisions.jsonl`` and ``config.json`` under ``--out/runs``, from which the
 command reruns (``--runs <out>/runs``).
 """
@@ -227,7 +227,8 @@ def main(argv=None) -> list[dict]:
         for label in dict.fromkeys([*labels, "Baseline"]):
             for run in sorted(folders[label].glob("seed*")):
                 target = out / "runs" / label / run.name
-                if target.resolve() == run.resolve():
+                finished = len(methods[label].get(int(run.name[4:]), {"rows": []})["rows"]) > episodes
+                if target.resolve() == run.resolve() or not finished:
                     continue
                 target.mkdir(parents=True, exist_ok=True)
                 for name in ("metrics.csv", "decisions.jsonl", "config.json"):
