@@ -53,7 +53,7 @@ def pooled_threshold(points: Iterable[tuple[float, float]], target: float) -> tu
     threshold never replans more in expectation, but a measured rate can be
     out of order: a threshold that makes an episode fail may replan as often
     as a stricter one that does not. The rates are fitted by a non-increasing
-    step function (isotonic regression, pool-adjacent-violators, each point
+    step function (``scipy.optimize.isotonic_regression``, each point
     weighted equally) and the threshold whose fitted rate is closest to
     ``target`` is returned with that fitted rate; a tie goes to the stricter
     (smaller) threshold.
@@ -65,16 +65,9 @@ def pooled_threshold(points: Iterable[tuple[float, float]], target: float) -> tu
     pts = sorted((float(t), float(r)) for t, r in points)
     if not pts:
         raise ValueError("pooled_threshold: got no (threshold, rate) points")
-    blocks: list[list[tuple[float, float]]] = []
-    for pt in pts:
-        blocks.append([pt])
-        while len(blocks) > 1 and _mean_rate(blocks[-2]) < _mean_rate(blocks[-1]):
-            last = blocks.pop()
-            blocks[-1].extend(last)
-    fitted = [(t, _mean_rate(block)) for block in blocks for t, _ in block]
+    from scipy.optimize import isotonic_regression
+
+    rates = isotonic_regression([r for _, r in pts], increasing=False).x
+    fitted = [(t, float(r)) for (t, _), r in zip(pts, rates)]
     threshold, rate = min(fitted, key=lambda tr: (abs(tr[1] - target), tr[0]))
     return threshold, rate
-
-
-def _mean_rate(block: list[tuple[float, float]]) -> float:
-    return sum(r for _, r in block) / len(block)
