@@ -275,6 +275,17 @@ def test_a_half_written_last_line_is_skipped_and_its_job_written_again(tmp_path)
     assert [r["seed"] for r in results] == [0, 1] and len(read_jsonl(log)) == 2
 
 
+def test_run_sweep_passes_imports_schema_and_guard(tmp_path, monkeypatch):
+    monkeypatch.delitem(sys.modules, "sweep_plugin", raising=False)
+    monkeypatch.setattr(sweep_jobs, "REGISTERED", {})
+    guarded = []
+    results = run_sweep(sweep_jobs.uses_the_plugin, [{"seed": 0}], tmp_path / "log.jsonl", imports=["sweep_plugin"],
+                        schema={"seed": int, "value": float}, guard=lambda: guarded.append(1))
+    assert results[0]["value"] == 41.5 and guarded
+    with pytest.raises(LoadError, match="value"):
+        run_sweep(sweep_jobs.uses_the_plugin, [{"seed": 0}], tmp_path / "log.jsonl", schema={"seed": int, "value": str})
+
+
 @pytest.mark.parametrize("workers", [1, 2])
 def test_imports_run_in_the_driver_and_on_every_worker(tmp_path, workers, monkeypatch):
     monkeypatch.delitem(sys.modules, "sweep_plugin", raising=False)

@@ -529,8 +529,9 @@ class SweepRunner:
 def run_sweep(fn: JobFn, jobs: Iterable[Job], log: str | os.PathLike, *, backend: str = "local",
               workers: int = 1, address: str | None = None, key: KeySpec = None, progress: bool = False,
               on_result: Callable[[dict, dict], Any] | None = None, desc: str = "sweep",
-              ray_init: Mapping[str, Any] | None = None) -> list[dict]:
-    """``SweepRunner(backend, workers, address, progress, ray_init).run(fn, jobs, log, ...)`` in one call.
+              ray_init: Mapping[str, Any] | None = None, imports: Sequence[str] = (),
+              schema: Mapping[str, Any] | None = None, guard: Callable[[], None] | None = None) -> list[dict]:
+    """``SweepRunner(backend, workers, address, progress, ray_init, imports).run(fn, jobs, log, ...)`` in one call.
 
     See :class:`SweepRunner` for the arguments and :meth:`SweepRunner.run`
     for what it returns and raises.
@@ -546,8 +547,8 @@ def run_sweep(fn: JobFn, jobs: Iterable[Job], log: str | os.PathLike, *, backend
         [0, 1, 2]
     """
     runner = SweepRunner(backend=backend, workers=workers, address=address, progress=progress,
-                         ray_init=ray_init)
-    return runner.run(fn, jobs, log, key=key, on_result=on_result, desc=desc)
+                         ray_init=ray_init, imports=tuple(imports))
+    return runner.run(fn, jobs, log, key=key, on_result=on_result, desc=desc, schema=schema, guard=guard)
 
 
 def example_job(job: Mapping[str, Any]) -> dict:
