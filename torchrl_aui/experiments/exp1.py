@@ -29,9 +29,8 @@ controller that has seen the model act.
 
 Resuming: finished episodes are appended to ``episodes.jsonl`` under their
 ``(spec, seed)`` key, so rerunning the same call runs only the missing ones,
-even after a kill in the middle of a line. Logs written by the earlier
-``examples/exp1.py`` (records without ``"job_key"``) resume too: their
-records count as finished by their spec and seed and stay as they are. A log
+even after a kill in the middle of a line. A record without ``"job_key"``
+counts as finished by its spec and seed, and stays as it is. A log
 holding episodes of another planner config is refused. The table and figures
 are made from the episodes of the requested specs and seeds only.
 
