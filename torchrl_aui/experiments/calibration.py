@@ -28,6 +28,7 @@ from ..gated import GatedPlanner
 from ..gates import GATES, ReplanGate, gate_label, make_gate, parse_gate_spec, pooled_threshold, threshold_for_rate
 from ..io import NUMBER, FolderLock, read_jsonl
 from ..tasks import make_env
+from ..viz.tables import markdown_table
 from .options import check_gate_list, check_log_planner, check_planner
 from .pretrained import pretrained, pretrained_gate
 from .sweep import KEY_FIELD, SweepRunner, job_key
@@ -391,18 +392,17 @@ def calibration_markdown(records: Sequence[Mapping]) -> str:
         >>> print(calibration_markdown([record]).splitlines()[-1])
         | NSKIP1 | 0.50 | 1 | 1 / 2 | 0.500 | 0.500 | 0.000 | 0.50-0.50 | yes | -4.0 |
     """
-    lines = ["| gate | target | threshold | episodes (calibration / check) | rate (calibration) | "
-             "rate (check seeds) | s.e. | per-episode range | within ±5 pp | check reward |",
-             "|---|---|---|---|---|---|---|---|---|---|"]
+    header = ["gate", "target", "threshold", "episodes (calibration / check)", "rate (calibration)",
+              "rate (check seeds)", "s.e.", "per-episode range", "within ±5 pp", "check reward"]
+    rows = []
     for r in records:
         rates = torch.tensor(r["check_rates"], dtype=torch.float64)
         se = float(rates.std() / len(rates) ** 0.5) if len(rates) > 1 else float("nan")
-        lines.append(f"| {r['gate']} | {r['target']:.2f} | {r['threshold']:.4g} | "
-                     f"{r['calibration_episodes']} / {len(rates)} | {r['calibration_rate']:.3f} | "
-                     f"{r['check_rate']:.3f} | {se:.3f} | {rates.min():.2f}-{rates.max():.2f} | "
-                     f"{'yes' if r['within_5pp'] else 'no'} | "
-                     f"{sum(r['check_rewards']) / len(r['check_rewards']):.1f} |")
-    return "\n".join(lines) + "\n"
+        rows.append([r["gate"], f"{r['target']:.2f}", f"{r['threshold']:.4g}",
+                     f"{r['calibration_episodes']} / {len(rates)}", f"{r['calibration_rate']:.3f}",
+                     f"{r['check_rate']:.3f}", f"{se:.3f}", f"{rates.min():.2f}-{rates.max():.2f}",
+                     "yes" if r["within_5pp"] else "no", f"{sum(r['check_rewards']) / len(r['check_rewards']):.1f}"])
+    return markdown_table(header, rows)
 
 
 def read_calibration(log: str | os.PathLike) -> list[dict]:

@@ -68,6 +68,7 @@ from ..gated import GatedPlanner
 from ..gates import GATES, gate_label, parse_gate_spec
 from ..io import NUMBER, FolderLock, read_jsonl
 from ..tasks import make_env
+from ..viz.tables import markdown_table
 from ..viz.video import FrameCapture, video_name, video_paths, write_clip
 from .options import check_gate_specs, check_log_planner, check_planner, check_seeds, device_field
 from .paper import PAPER, PAPER_COLUMNS, SWEEPS
@@ -420,9 +421,7 @@ def write_table(rows: Sequence[Mapping], out: str | os.PathLike) -> list[Path]:
     def fmt(value):
         return "–" if value is None else (f"{value:.2f}" if isinstance(value, float) else str(value))
 
-    lines = ["| " + " | ".join(TABLE_COLUMNS) + " |", "|" + "---|" * len(TABLE_COLUMNS)]
-    lines += ["| " + " | ".join(fmt(row[c]) for c in TABLE_COLUMNS) + " |" for row in rows]
-    md_path.write_text("\n".join(lines) + "\n")
+    md_path.write_text(markdown_table(TABLE_COLUMNS, ([row[c] for c in TABLE_COLUMNS] for row in rows), fmt))
     return [csv_path, md_path]
 
 

@@ -28,6 +28,7 @@ import torch
 from ..analysis import EXP2_COLUMNS, MissingRunsError, exp2_row, paired_episodes
 from ..io import NUMBER, FolderLock, LoadError, read_json
 from ..tasks import get_task
+from ..viz.tables import markdown_table
 from ..training import train
 from .options import PRESET_FIELDS, check_gate_specs, check_seeds, device_field
 from .paper_online import PAPER_ONLINE_COLUMNS, paper_online_row
@@ -345,10 +346,9 @@ def exp2_markdown(table: Sequence[Mapping], experiment: Mapping, baseline_episod
     if experiment.get("overrides"):
         setting += ", " + ", ".join(f"{k}={v}" for k, v in experiment["overrides"].items())
     lines = [f"{setting}, {experiment['episodes']} planner episodes, seeds {experiment['seeds']}; "
-             f"baseline mean iteration time {baseline_episode_time:.1f} s", "",
-             "| " + " | ".join(EXP2_REPORT_COLUMNS) + " |", "|" + "---|" * len(EXP2_REPORT_COLUMNS)]
-    lines += ["| " + " | ".join(_fmt(r[c]) for c in EXP2_REPORT_COLUMNS) + " |" for r in table]
-    return "\n".join(lines) + "\n"
+             f"baseline mean iteration time {baseline_episode_time:.1f} s", ""]
+    return "\n".join(lines) + "\n" + markdown_table(EXP2_REPORT_COLUMNS, ([r[c] for c in EXP2_REPORT_COLUMNS]
+                                                                          for r in table), _fmt)
 
 
 def plot_exp2(runs: Mapping[str, Mapping[int, Sequence[Mapping]]], baseline_episode_time: float,

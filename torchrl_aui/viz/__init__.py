@@ -1,4 +1,5 @@
-"""Pictures: episode videos (:mod:`.video`), plans drawn against reality (:mod:`.plans`) and learning curves (:mod:`.curves`).
+"""Pictures and reports: episode videos (:mod:`.video`), plans drawn against reality (:mod:`.plans`), learning
+curves (:mod:`.curves`) and the reports' markdown tables (:mod:`.tables`).
 
 This layer draws what the experiments recorded; it imports only
 :mod:`torchrl_aui.keys` and loads matplotlib, PIL and the video writers when
