@@ -68,6 +68,7 @@ from ..gated import GatedPlanner
 from ..gates import GATES, gate_label, parse_gate_spec
 from ..io import NUMBER, FolderLock, read_jsonl
 from ..tasks import make_env
+from ..viz.style import new_figure, save_figure
 from ..viz.tables import markdown_table
 from ..viz.video import FrameCapture, video_name, video_paths, write_clip
 from .options import check_gate_specs, check_log_planner, check_planner, check_seeds, device_field
@@ -465,16 +466,8 @@ def plan_ages(replanned: str) -> list[int]:
 
 
 def _figure(size: tuple[float, float]):
-    from matplotlib.figure import Figure
-
-    fig = Figure(figsize=size)
+    fig = new_figure(size)
     return fig, fig.subplots()
-
-
-def _save(fig, path: Path) -> Path:
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    return path
 
 
 def plot_reward_vs_replanning(rows: Sequence[Mapping], path: str | os.PathLike, title: str = "") -> Path:
@@ -501,7 +494,7 @@ def plot_reward_vs_replanning(rows: Sequence[Mapping], path: str | os.PathLike, 
     ax.invert_xaxis()
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
-    return _save(fig, Path(path))
+    return save_figure(fig, path)
 
 
 def plot_trajectory_quality(records: Sequence[Mapping], path: str | os.PathLike) -> Path | None:
@@ -528,7 +521,7 @@ def plot_trajectory_quality(records: Sequence[Mapping], path: str | os.PathLike)
     ax.set_title("trajectory quality")
     ax.grid(alpha=0.3)
     ax.legend()
-    return _save(fig, Path(path))
+    return save_figure(fig, path)
 
 
 def plot_gate_scores(records: Sequence[Mapping], path: str | os.PathLike, min_count: int = 5) -> Path | None:
@@ -557,7 +550,7 @@ def plot_gate_scores(records: Sequence[Mapping], path: str | os.PathLike, min_co
     ax.set_title(f"gate score against plan age (ages seen ≥ {min_count} times; replans included)")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7)
-    return _save(fig, Path(path))
+    return save_figure(fig, path)
 
 
 def write_figures(records: Sequence[Mapping], rows: Sequence[Mapping], out: str | os.PathLike,

@@ -28,6 +28,7 @@ import torch
 from ..analysis import EXP2_COLUMNS, MissingRunsError, exp2_row, paired_episodes
 from ..io import NUMBER, FolderLock, LoadError, read_json
 from ..tasks import get_task
+from ..viz.style import new_figure, save_figure
 from ..viz.tables import markdown_table
 from ..training import train
 from .options import PRESET_FIELDS, check_gate_specs, check_seeds, device_field
@@ -355,12 +356,8 @@ def plot_exp2(runs: Mapping[str, Mapping[int, Sequence[Mapping]]], baseline_epis
               path: str | os.PathLike, experiment: Mapping) -> Path:
     """The report's figure: reward against relative wall time; the second half's rewards by episode (every method
     meets the same goals at the same episode); replanning rate and prediction error by episode."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, axes = plt.subplots(4, 1, figsize=(7, 13), sharex=False)
+    fig = new_figure((7, 13))
+    axes = fig.subplots(4, 1, sharex=False)
     for label, by_seed in runs.items():
         rew = np.array([[r["episode_reward"] for r in rows] for rows in by_seed.values()])
         t = np.array([np.cumsum([r["iteration_time"] for r in rows]) for rows in by_seed.values()])
@@ -389,10 +386,7 @@ def plot_exp2(runs: Mapping[str, Mapping[int, Sequence[Mapping]]], baseline_epis
     for ax in axes:
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return Path(path)
+    return save_figure(fig, path)
 
 
 @dataclass

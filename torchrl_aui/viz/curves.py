@@ -1,19 +1,16 @@
 """Small matplotlib helpers for the example and benchmark scripts."""
 from __future__ import annotations
 
-from pathlib import Path
 from typing import Mapping, Sequence
+
+from .style import new_figure, save_figure
 
 
 def plot_rewards(runs: Mapping[str, Sequence[dict]], path, *, title: str = "", x: str = "iteration",
                  threshold: float | None = None):
     """Episode reward against ``x`` (a metrics column), one line per run; saves a PNG."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(6, 4))
+    fig = new_figure((6, 4))
+    ax = fig.subplots()
     for label, rows in runs.items():
         ax.plot([r[x] for r in rows], [r["episode_reward"] for r in rows], marker="o", ms=3, label=label)
     if threshold is not None:
@@ -23,8 +20,5 @@ def plot_rewards(runs: Mapping[str, Sequence[dict]], path, *, title: str = "", x
     ax.set_title(title)
     ax.grid(alpha=0.3)
     ax.legend()
-    fig.tight_layout()
-    Path(path).parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    save_figure(fig, path)
     return path

@@ -50,6 +50,7 @@ import torch
 from tensordict.utils import NestedKey
 
 from .. import keys as K
+from .style import new_figure, save_figure
 
 __all__ = [
     "TASK_DIMS", "PROJECTION_STEP", "PROJECTION_OBS_LOC", "PROJECTION_OBS_SCALE", "PROJECTION_OBS_MODEL_SCALE",
@@ -365,12 +366,6 @@ class _Episode:
         ax.grid(alpha=0.3, which="major")
 
 
-def _figure(size):
-    from matplotlib.figure import Figure
-
-    return Figure(figsize=size)
-
-
 def _legend(ax, has_projection: bool, threshold) -> None:
     from matplotlib.lines import Line2D
     from matplotlib.patches import Patch
@@ -389,11 +384,7 @@ def _legend(ax, has_projection: bool, threshold) -> None:
 
 def _save(fig, path) -> None:
     if path is not None:
-        path = os.fspath(path)
-        folder = os.path.dirname(path)
-        if folder:
-            os.makedirs(folder, exist_ok=True)
-        fig.savefig(path, dpi=110, bbox_inches="tight")
+        save_figure(fig, path, dpi=110, tight=False, bbox_inches="tight")
 
 
 def plot_plan_against_reality(rollout_td, *, dims: Sequence[int] | Sequence[tuple[int, str]] | int | None = None,
@@ -434,7 +425,7 @@ def plot_plan_against_reality(rollout_td, *, dims: Sequence[int] | Sequence[tupl
         dims = default_dims(task, episode.states.shape[-1])
     chosen = _dims(rollout_td, dims, dim_names)
     rows = len(chosen) + 2
-    fig = _figure((12, 2.1 * rows + 0.6))
+    fig = new_figure((12, 2.1 * rows + 0.6))
     axes = fig.subplots(rows, 1, sharex=True, gridspec_kw={"height_ratios": [1.0] * (rows - 1) + [0.75]})
     for ax, (d, name) in zip(axes, chosen):
         episode.state_panel(ax, d, name, projections)
@@ -464,7 +455,7 @@ def plot_plan_overview(rollouts: Mapping[str, object], *, dim: int | tuple[int, 
     """
     if not rollouts:
         raise ValueError("plot_plan_overview needs at least one rollout")
-    fig = _figure((4.6 * len(rollouts), 7.0))
+    fig = new_figure((4.6 * len(rollouts), 7.0))
     axes = fig.subplots(3, len(rollouts), sharex=True, squeeze=False,
                         gridspec_kw={"height_ratios": [1.0, 0.7, 0.6]})
     for col, (label, td) in enumerate(rollouts.items()):
