@@ -252,3 +252,47 @@ def test_paper_cp_block_by_our_labels():
     assert paper_online_row("pets_cartpole", "Baseline") == {
         "paper Rw": 181.68, "paper RcPer@Max": 1.0, "paper EpN@Max": 57, "paper RelEp#@Max": 58.0}
     assert set(paper_online_row("test_point1d", "Baseline").values()) == {None}
+
+
+def test_exp2_killed_mid_run_resumes_to_the_same_numbers(tmp_path):
+    """A straight run and one SIGKILLed after its second episode, then started again, log the same numbers."""
+    import csv
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+    from pathlib import Path
+
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(Path(__file__).parent), os.environ.get("PYTHONPATH", "")])}
+
+    def command(out):
+        return [sys.executable, "-m", "torchrl_aui", "exp2", "--import", "point1d_task", "--task", "test_point1d",
+                "--episodes", "5", "--seeds", "0", "--gates", "spread:budget=0.3", "--set", "epochs=3",
+                "--out", str(out)]
+
+    subprocess.run(command(tmp_path / "A"), env=env, check=True, capture_output=True, timeout=600)
+    metrics = tmp_path / "B" / "SPREAD@0.3" / "seed0" / "metrics.csv"
+    proc = subprocess.Popen(command(tmp_path / "B"), env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                            start_new_session=True)
+    deadline = time.monotonic() + 600
+    while not (metrics.exists() and len(metrics.read_text().splitlines()) >= 3) and time.monotonic() < deadline:
+        time.sleep(0.02)
+    running = proc.poll() is None
+    os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait()
+    assert running, "the run ended before it could be killed"
+    logged = len(metrics.read_text().splitlines()) - 1
+    assert 2 <= logged < 6
+    again = subprocess.run(command(tmp_path / "B"), env=env, capture_output=True, text=True, timeout=600)
+    assert again.returncode == 0, again.stderr[-2000:]
+    assert "took over the lock" in again.stderr
+
+    def numbers(path):
+        with open(path) as f:
+            return [{k: v for k, v in row.items() if not k.endswith("_time")} for row in csv.DictReader(f)]
+
+    straight = numbers(tmp_path / "A" / "SPREAD@0.3" / "seed0" / "metrics.csv")
+    assert len(straight) == 6 and numbers(metrics) == straight
+    decisions = [p / "SPREAD@0.3" / "seed0" / "decisions.jsonl" for p in (tmp_path / "A", tmp_path / "B")]
+    assert decisions[0].read_text() == decisions[1].read_text()

@@ -336,7 +336,7 @@ def test_safe_loader_names_the_file_and_never_advises_weights_only_false(tmp_pat
             assert str(path) in text, kind
             assert "weights_only" not in text and "safe_globals" not in text, (kind, text)
             assert info.value.__cause__ is None and info.value.__suppress_context__, kind  # no torch text below
-    with pytest.raises(LoadError, match="holds a Python object of type conftest.Point1D"):
+    with pytest.raises(LoadError, match="holds a Python object of type point1d_task.Point1D"):
         load_file(tmp_path / "hostile.pt")
     with pytest.raises(LoadError, match="no cache at"):
         load_file(tmp_path / "missing.pt", what="cache")
