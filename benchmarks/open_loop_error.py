@@ -21,45 +21,10 @@ from pathlib import Path
 
 import torch
 
-from torchrl_aui.factory import make_planner
-from torchrl_aui.gated import GatedPlanner
-from torchrl_aui.gates import NSkip
+from torchrl_aui.experiments.diagnostics import collect_pets_episodes, open_loop_error
 from torchrl_aui.io import load_file, save_file
-from torchrl_aui.planners import imagine
-from torchrl_aui.tasks import make_env
 from torchrl_aui.training import load_pretrained
-
-
-def collect(checkpoint: str, episodes: int) -> dict:
-    task, preset, model, _ = load_pretrained(checkpoint)
-    policy = GatedPlanner(make_planner(task, model, preset), NSkip(0))
-    obs, act, nxt = [], [], []
-    for k in range(episodes):
-        env = policy.prepare_env(make_env(task))
-        env.set_seed(30_000 + k)
-        torch.manual_seed(30_000 + k)
-        td = env.rollout(preset.task_horizon, policy=policy)
-        obs.append(td["observation"])
-        act.append(td["action"])
-        nxt.append(td["next", "observation"])
-        print(f"test episode {k}: reward {float(td['next', 'reward'].sum()):.1f}", flush=True)
-    return {"observation": torch.stack(obs), "action": torch.stack(act), "next_observation": torch.stack(nxt)}
-
-
-@torch.no_grad()
-def open_loop_errors(checkpoint: str, data: dict, particles: int) -> torch.Tensor:
-    """``[starts, H]`` errors of ``checkpoint``'s model on ``data``'s episodes."""
-    task, preset, model, _ = load_pretrained(checkpoint)
-    H = preset.plan_horizon
-    obs, act, nxt = data["observation"], data["action"], data["next_observation"]
-    E, T = obs.shape[:2]
-    starts = [(e, t) for e in range(E) for t in range(T - H + 1)]
-    s0 = torch.stack([obs[e, t] for e, t in starts])
-    actions = torch.stack([act[e, t:t + H] for e, t in starts]).unsqueeze(1)
-    truth = torch.stack([nxt[e, t:t + H] for e, t in starts])
-    torch.manual_seed(0)
-    im = imagine(model, task.reward_fn, s0, actions, particles, termination_fn=task.termination_fn, stats=True)
-    return (im.obs_loc[:, 0] - truth).norm(dim=-1)
+from torchrl_aui.viz.style import new_figure, save_figure
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -82,11 +47,13 @@ def main(argv=None):
     if data_path.exists():
         data = load_file(data_path, what="test episodes", keys=("observation", "action", "next_observation"))
     else:
-        data = collect(args.collect_with or args.checkpoints[-1], args.episodes)
+        task, preset, model, _ = load_pretrained(args.collect_with or args.checkpoints[-1])
+        data = collect_pets_episodes(task, model, preset, args.episodes, log=lambda line: print(line, flush=True))
         save_file(data_path, data)
     rows, curves = [], {}
     for ckpt in args.checkpoints:
-        err = open_loop_errors(ckpt, data, args.particles)
+        task, preset, model, _ = load_pretrained(ckpt)
+        err = open_loop_error(model, task, data, preset.plan_horizon, args.particles)
         name = Path(ckpt).parent.name + "/" + Path(ckpt).stem
         curves[name] = err
         for k in range(err.shape[1]):
@@ -96,12 +63,8 @@ def main(argv=None):
         w = csv.DictWriter(f, fieldnames=list(rows[0]))
         w.writeheader()
         w.writerows(rows)
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(6.5, 4))
+    fig = new_figure((6.5, 4))
+    ax = fig.subplots()
     for name, err in curves.items():
         k = torch.arange(1, err.shape[1] + 1)
         ax.plot(k, err.mean(0), marker=".", label=f"{name} (mean)")
@@ -111,9 +74,7 @@ def main(argv=None):
     ax.set_title(f"open-loop prediction error on {data['observation'].shape[0]} real PETS episodes")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7)
-    fig.tight_layout()
-    fig.savefig(out / "open_loop_error.png", dpi=120)
-    plt.close(fig)
+    save_figure(fig, out / "open_loop_error.png")
     print("| checkpoint | " + " | ".join(f"k={k}" for k in (1, 3, 5, 10, 15, 20, 25)) + " |")
     print("|---|" + "---|" * 7)
     for name, err in curves.items():

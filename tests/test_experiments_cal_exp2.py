@@ -296,3 +296,20 @@ def test_exp2_killed_mid_run_resumes_to_the_same_numbers(tmp_path):
     assert len(straight) == 6 and numbers(metrics) == straight
     decisions = [p / "SPREAD@0.3" / "seed0" / "decisions.jsonl" for p in (tmp_path / "A", tmp_path / "B")]
     assert decisions[0].read_text() == decisions[1].read_text()
+
+
+def test_open_loop_error_is_zero_for_the_true_dynamics_and_grows_with_a_wrong_step():
+    from conftest import TINY, LinearDynamics
+
+    from torchrl_aui.experiments.diagnostics import open_loop_error
+
+    actions = torch.rand(2, 12, 1) * 2 - 1
+    obs = torch.cumsum(torch.cat([torch.zeros(2, 1, 1), 0.2 * actions[:, :-1]], 1), 1)
+    data = {"observation": obs, "action": actions, "next_observation": obs + 0.2 * actions}
+    exact = open_loop_error(LinearDynamics(1, dt=0.2), TINY, data, horizon=4, particles=1)
+    assert exact.shape == (2 * (12 - 4 + 1), 4) and exact.abs().max() < 1e-6
+    wrong = open_loop_error(LinearDynamics(1, dt=0.3), TINY, data, horizon=4, particles=1)
+    cum = torch.stack([actions[e, t:t + 4, 0].cumsum(0) for e in range(2) for t in range(9)])
+    assert torch.allclose(wrong, 0.1 * cum.abs(), atol=1e-5)
+    with pytest.raises(ValueError, match="horizon must be in"):
+        open_loop_error(LinearDynamics(1), TINY, data, horizon=13, particles=1)

@@ -21,8 +21,11 @@ from .pretrained import Pretrained, pretrained, pretrained_gate
 from .replay import (RngTape, episode_rollout, plan_against_reality, plan_figure_name, reproject,
                           score_threshold)
 from .paper import PAPER, PAPER_COLUMNS, SWEEPS
+from .diagnostics import collect_pets_episodes, open_loop_error
 
 __all__ = [
+    "collect_pets_episodes",
+    "open_loop_error",
     "CalibrationResult",
     "calibrate_threshold",
     "BACKENDS",
