@@ -1,14 +1,13 @@
-"""Train an Experiment I model (PETS Cartpole by default) in stages, keeping a checkpoint of every stage.
+"""Train an Experiment I model (PETS Cartpole by default), keeping a checkpoint of every stage.
 
     python benchmarks/exp1_model.py --stages 15 25 40 --out runs/exp1_model/h200
     python benchmarks/exp1_model.py --stages 15 25 40 --hidden 500 --out runs/exp1_model/h500
 
-PETS (replanning every step, the ``cpu`` preset) trains from scratch; after
-``stages[k]`` planner episodes the checkpoint is copied to
-``<out>/checkpoint_ep<stages[k]>.pt``. Each stage resumes the previous one,
-and a resumed run repeats the uninterrupted one, so the stage-``k``
-checkpoint is what ``train(episodes=stages[k])`` alone would write. Rerunning
-the command skips finished stages. ``--hidden`` and ``--holdout`` override the
+PETS (replanning every step, the ``cpu`` preset) trains from scratch for
+``max(stages)`` planner episodes (``train(keep_checkpoints=stages)``, the
+same as ``torchrl-aui train --keep-checkpoints ...``): the model after
+``stages[k]`` episodes is ``<out>/checkpoint_ep<stages[k]>.pt``. Rerunning
+the command resumes the run. ``--hidden`` and ``--holdout`` override the
 preset's width and holdout ratio (the PETS code trains on all data).
 
 Prints the learning curve and writes ``<out>/learning.png``; the open-loop
@@ -16,13 +15,12 @@ prediction error of every stage is measured by
 ``benchmarks/open_loop_error.py``.
 """
 import argparse
-import shutil
 from pathlib import Path
 
 import torch
 
-from torchrl_aui.viz.curves import plot_rewards
 from torchrl_aui.training import train
+from torchrl_aui.viz.curves import plot_rewards
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -46,20 +44,12 @@ def main(argv=None):
         overrides["hidden"] = args.hidden
     if args.holdout is not None:
         overrides["holdout_ratio"] = args.holdout
-    result = None
+    result = train(args.task, "cpu", episodes=max(args.stages), seed=args.seed, out_dir=out, resume=True,
+                   logger=None, keep_checkpoints=args.stages, **overrides)
     for episodes in sorted(args.stages):
-        stage = out / f"checkpoint_ep{episodes}.pt"
-        if stage.exists():
-            continue
-        result = train(args.task, "cpu", episodes=episodes, seed=args.seed, out_dir=out / "run",
-                       resume=True, logger=None, **overrides)
-        shutil.copyfile(out / "run" / "checkpoint.pt", stage)
-        best = max(result.rewards[1:])
-        print(f"stage {episodes}: best episode {best:.1f}, wall {result.rows[-1]['wall_time']:.0f} s -> {stage}",
-              flush=True)
-    if result is None:
-        result = train(args.task, "cpu", episodes=max(args.stages), seed=args.seed, out_dir=out / "run",
-                       resume=True, logger=None, progress=False, **overrides)
+        best = max(result.rewards[1:episodes + 1])
+        print(f"stage {episodes}: best episode {best:.1f}, wall {result.rows[episodes]['wall_time']:.0f} s "
+              f"-> {out / f'checkpoint_ep{episodes}.pt'}", flush=True)
     plot_rewards({f"seed {args.seed}": result.rows}, out / "learning.png",
                  title=f"PETS on {args.task}, cpu planner {overrides or ''}")
     for r in result.rows:

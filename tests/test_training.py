@@ -113,3 +113,15 @@ def test_accounting_adds_up(tmp_path):
 def test_unknown_gate_lists_known(tmp_path):
     with pytest.raises(KeyError, match="known gates"):
         run(tmp_path, "bad", gate="nope:beta=1")
+
+
+def test_keep_checkpoints_keeps_the_model_of_each_stage(tmp_path):
+    train("test_point1d", "cpu", out_dir=tmp_path / "long", episodes=3, seed=0, progress=False, logger=None,
+          keep_checkpoints=(1, 3), epochs=2)
+    assert sorted(p.name for p in (tmp_path / "long").glob("checkpoint*.pt")) == [
+        "checkpoint.pt", "checkpoint_ep1.pt", "checkpoint_ep3.pt"]
+    train("test_point1d", "cpu", out_dir=tmp_path / "short", episodes=1, seed=0, progress=False, logger=None, epochs=2)
+    kept, short = (load_checkpoint(tmp_path / d / name) for d, name in (("long", "checkpoint_ep1.pt"),
+                                                                        ("short", "checkpoint.pt")))
+    assert kept["iteration"] == short["iteration"] == 1
+    assert all(torch.equal(kept["model"][k], short["model"][k]) for k in short["model"])

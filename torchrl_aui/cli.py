@@ -73,6 +73,9 @@ def train_arguments(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
     p.add_argument("--video", type=int, default=None, metavar="EVERY",
                    help="record every EVERY-th planner episode and the last one as a video, replans marked, in "
                    "<run dir>/videos/iteration<NNN>.mp4 (.gif without the video extra); default: none")
+    p.add_argument("--keep-checkpoints", type=int, nargs="+", default=[], metavar="N",
+                   help="also keep the checkpoint after planner episode N as <run dir>/checkpoint_ep<N>.pt "
+                   "(models of several training stages from one run)")
     _imports(p)
     return p
 
@@ -147,7 +150,7 @@ def _train(args) -> None:
             run_dir = root / (gate_label(spec) if len(args.gates) > 1 else "") / f"seed{seed}"
             result = train(args.task, args.preset, episodes=args.episodes, seed=seed, out_dir=run_dir,
                            resume=args.resume, logger=args.logger, device=args.device, gate=spec, video=args.video,
-                           **overrides)
+                           keep_checkpoints=args.keep_checkpoints, **overrides)
             plot_rewards({f"seed {seed}": result.rows}, result.out_dir / "reward.png",
                          title=f"{spec} on {args.task} ({args.preset} preset)")
             best = max(result.rewards[1:], default=float("nan"))

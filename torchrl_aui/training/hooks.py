@@ -482,14 +482,17 @@ class Checkpointing(RunHook):
         hooks: further hooks whose state is saved, by name.
         guard: called before each save; raises to stop a run whose folder
             another process took (:meth:`~torchrl_aui.io.FolderLock.check`).
+        keep: iterations whose checkpoint is also written to
+            ``checkpoint_ep<iteration>.pt`` beside :attr:`path`.
     """
 
     ops = (("post_steps_log", "save"),)
 
     def __init__(self, path: str | Path, ctx: RunContext, *, model, optimizer, buffer: ReplayBuffer,
                  gate: ReplanGate, record: Mapping[str, Any], hooks: Mapping[str, TrainerHookBase] | None = None,
-                 guard: Callable[[], None] | None = None):
+                 guard: Callable[[], None] | None = None, keep: Sequence[int] = ()):
         self.path, self.ctx, self.record = Path(path), ctx, dict(record)
+        self.keep = frozenset(int(k) for k in keep)
         self.model, self.optimizer, self.buffer, self.gate = model, optimizer, buffer, gate
         self.hooks = dict(hooks or {})
         self.guard = guard
@@ -532,7 +535,10 @@ class Checkpointing(RunHook):
         """Writes :meth:`state_dict` to :attr:`path` (a ``post_steps_log`` op: what it returns would be logged)."""
         if self.guard is not None:
             self.guard()
-        save_checkpoint(self.path, self.state_dict())
+        payload = self.state_dict()
+        save_checkpoint(self.path, payload)
+        if self.ctx.iteration in self.keep:
+            save_checkpoint(self.path.with_name(f"checkpoint_ep{self.ctx.iteration}.pt"), payload)
 
 
 def _write_csv(path: Path, rows: list[dict]) -> None:

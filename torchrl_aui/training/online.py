@@ -71,6 +71,7 @@ def train(
     progress: bool = True,
     hooks: Sequence[TrainerHookBase] = (),
     video: int | Sequence[int] | None = None,
+    keep_checkpoints: Sequence[int] = (),
     **preset_overrides,
 ) -> RunResult:
     """Trains PETS (or a gated planner) from scratch, one episode per iteration.
@@ -131,6 +132,10 @@ def train(
             recorded episodes only; rendering draws no random number, so the
             run is the same as without video. ``None`` (default): no
             rendering and nothing added to the env.
+        keep_checkpoints: iterations whose checkpoint is also kept as
+            ``out_dir/checkpoint_ep<N>.pt`` (the model after ``N`` planner
+            episodes, e.g. Experiment I's models of several stages from one
+            run); not part of what identifies the run.
         preset_overrides: fields of the preset to replace (``population=50``...).
 
     Returns:
@@ -150,11 +155,12 @@ def train(
     out_dir = Path(out_dir if out_dir is not None else f"runs/{task.name}/seed{seed}")
     with FolderLock(out_dir, "train") as lock:
         return _train(task, preset, episodes, seed, out_dir, resume, gate, refit_window, logger, device, progress,
-                      hooks, video, preset_overrides, lock)
+                      hooks, video, preset_overrides, lock, tuple(keep_checkpoints))
 
 
 def _train(task: Task, preset: Preset, episodes: int, seed: int, out_dir: Path, resume: bool, gate, refit_window: int,
-           logger, device, progress: bool, hooks, video, preset_overrides: dict, lock: FolderLock) -> RunResult:
+           logger, device, progress: bool, hooks, video, preset_overrides: dict, lock: FolderLock,
+           keep_checkpoints: tuple[int, ...] = ()) -> RunResult:
     """:func:`train` once it holds ``out_dir``."""
     torch.manual_seed(seed)
     model = make_model(task, preset, device=device)
@@ -171,7 +177,8 @@ def _train(task: Task, preset: Preset, episodes: int, seed: int, out_dir: Path, 
         named = _with_video(named, EpisodeVideo(ctx, out_dir / "videos", video, last=episodes))
     named.update(_user_hook_names(hooks, named))
     checkpointing = Checkpointing(out_dir / "checkpoint.pt", ctx, model=model, optimizer=optimizer, buffer=buffer,
-                                  gate=policy.gate, record=record, hooks=named, guard=lock.check)
+                                  gate=policy.gate, record=record, hooks=named, guard=lock.check,
+                                  keep=keep_checkpoints)
     _restore(checkpointing, resume, run)
     if ctx.iteration > episodes:
         return RunResult(ctx.rows, model, planner, policy, out_dir)
