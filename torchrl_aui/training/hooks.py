@@ -168,6 +168,10 @@ class RunHook(TrainerHookBase):
 class StoreTransitions(RunHook):
     """Adds every collected episode's transitions (only ``keys``, flattened) to the replay buffer.
 
+    Not TorchRL's ``ReplayBufferTrainer``: its ``extend`` stores the whole
+    batch, plans and gate entries included, while the model learns from the
+    transition keys only, and the buffer is saved in every checkpoint.
+
     Op: ``batch_process``.
     """
 
@@ -471,6 +475,11 @@ class Checkpointing(RunHook):
     ``iteration``, the ``model``, ``optimizer``, replay ``buffer``, metrics
     ``rows`` and ``gate`` states, and under ``"hooks"`` the
     :meth:`state_dict` of each hook in :attr:`hooks` by name.
+
+    Not ``Trainer.state_dict``: a resume is checked against the run record
+    and restored before the trainer is built (its iteration starts from the
+    checkpoint's), and the metrics rows and the gate's extra state must come
+    back too.
 
     Op: ``post_steps_log`` (:meth:`save`).
 
