@@ -138,7 +138,8 @@ def test_a_job_that_kills_its_worker_twice_fails_by_its_key_and_a_rerun_runs_onl
     with pytest.raises(JobError, match=r'job \{"seed":\d,"setting":"a"\} failed: a worker process died'):
         run_sweep(sweep_jobs.kill_on_seed, jobs, log, key=KEY, workers=2)  # seed 2, or one in flight beside it
     done = {r["seed"] for r in read_jsonl(log)}
-    assert sweep_jobs.KILL_SEED not in done and {0, 1} <= done
+    # seed 2 starts when seed 0 or 1 has finished; the other may still be in flight at both kills, and is lost
+    assert sweep_jobs.KILL_SEED not in done and done & {0, 1} and done <= {0, 1, 3}
     before = called(calls)
     assert run_sweep(sweep_jobs.record_call, jobs, log, key=KEY) == expected(jobs)
     assert called(calls) - before == Counter({("a", seed): 1 for seed in range(4) if seed not in done})
