@@ -18,6 +18,8 @@ from pathlib import Path
 
 import numpy as np
 
+from torchrl_aui.viz.style import new_figure, save_figure
+
 
 def rates(folder: Path, label: str) -> np.ndarray:
     """``[seeds, planner episodes]`` replanning rates of one method (runs cut to the shortest)."""
@@ -43,18 +45,18 @@ def parse_panel(items: list[str]) -> tuple[str, list[tuple[Path, str]]]:
     return items[0], lines
 
 
-def main(argv=None) -> Path:
+def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--panel", nargs="+", action="append", required=True, metavar="ITEM")
     p.add_argument("--out", required=True)
-    args = p.parse_args(argv)
-    import matplotlib
+    return p
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
 
+def main(argv=None) -> Path:
+    args = build_parser().parse_args(argv)
     panels = [parse_panel(items) for items in args.panel]
-    fig, axes = plt.subplots(1, len(panels), figsize=(5 * len(panels), 4), squeeze=False)
+    fig = new_figure((5 * len(panels), 4))
+    axes = fig.subplots(1, len(panels), squeeze=False)
     for ax, (title, lines) in zip(axes[0], panels):
         for i, (folder, label) in enumerate(lines):
             r = rates(folder, label)
@@ -73,11 +75,7 @@ def main(argv=None) -> Path:
         ax.set_title(title)
         ax.grid(alpha=0.3, which="both")
         ax.legend(fontsize=7)
-    fig.tight_layout()
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=120)
-    plt.close(fig)
+    out = save_figure(fig, args.out)
     print(out)
     return out
 
