@@ -59,8 +59,13 @@ from torchrl_aui.experiments import (PAPER, PLANNER_FIELDS, calibrate_threshold,
                                      pretrained, pretrained_gate, run_episode)
 from torchrl_aui.factory import make_planner
 from torchrl_aui.gates import GATES, gate_label, make_gate, parse_gate_spec, pooled_threshold
-from torchrl_aui.io import append_jsonl, read_json, read_jsonl
+from torchrl_aui.experiments import EPISODE_SCHEMA
+from torchrl_aui.io import NUMBER, FolderLock, append_jsonl, read_json, read_jsonl
 from torchrl_aui.tasks import make_env
+
+CALIBRATION_RECORD = {"family": str, "target": NUMBER, "threshold": NUMBER, "calibration_rate": NUMBER,
+                      "episodes": int, "history": list, "spec": str}
+"""The fields every record of ``calibration.jsonl`` and ``grid.jsonl`` holds."""
 
 COLUMNS = ("method", "target_rate", "seeds", "replan_rate", "reward_mean", "reward_std", "nskip_reward_mean",
            "diff_mean", "diff_ci_low", "diff_ci_high", "threshold", "nskip_rates", "label",
@@ -114,7 +119,7 @@ def grid_calibrations(args, planner_cfg: dict, out: Path, done: set) -> list[dic
     ``calibration.jsonl`` and returned.
     """
     grid_log = out / "grid.jsonl"
-    measured = read_jsonl(grid_log, what="grid log")
+    measured = read_jsonl(grid_log, what="grid log", schema=CALIBRATION_RECORD)
     have = {(g["family"], g["initial"]) for g in measured}
     todo = [(args.checkpoint, fam, 0.5, planner_cfg, args.calibration_episodes, 1, args.calibration_seed, value,
              args.tolerance) for fam in grid_families(args) for value in args.grid if (fam, value) not in have]
@@ -386,13 +391,19 @@ def main(argv=None):
         make_gate(spec)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
+    with FolderLock(out, "gates_vs_nskip"):
+        _run(args, planner_cfg, out)
+
+
+def _run(args, planner_cfg: dict, out: Path) -> None:
+    """Calibration, episodes and the report into ``out``, which this process holds."""
     config = {"checkpoint": args.checkpoint, "planner": planner_cfg}
     cfg_path = out / "config.json"
     if cfg_path.exists() and read_json(cfg_path, what="sweep config") != config:
         raise SystemExit(f"{out} holds results of {cfg_path.read_text()}; use another --out for {config}")
     cfg_path.write_text(json.dumps(config))
     cal_log = out / "calibration.jsonl"
-    calibrations = read_jsonl(cal_log, what="calibration log")
+    calibrations = read_jsonl(cal_log, what="calibration log", schema=CALIBRATION_RECORD)
     done = {(c["family"], c["target"]) for c in calibrations}
     guesses = {}
     if args.initial_from:
@@ -414,7 +425,7 @@ def main(argv=None):
     wanted = [c["spec"] for c in calibrations if c["family"] in args.gates and c["target"] in args.targets]
     specs = list(dict.fromkeys(["baseline", *nskip_specs, *wanted, *args.fixed]))
     ep_log = out / "episodes.jsonl"
-    episodes = read_jsonl(ep_log, what="episode log")
+    episodes = read_jsonl(ep_log, what="episode log", schema=EPISODE_SCHEMA)
     have = {(e["spec"], e["seed"]) for e in episodes}
     seeds = list(dict.fromkeys(args.seeds))
     todo = [{"checkpoint": args.checkpoint, "spec": s, "seed": seed, "planner": planner_cfg} for s in specs

@@ -104,6 +104,18 @@ def _load_benchmark(name):
     return load_script("benchmarks", name)
 
 
+def test_gates_vs_nskip_holds_its_folder_and_checks_its_logs(checkpoint, tmp_path):
+    from torchrl_aui.io import FolderLock, FolderLockedError, LoadError
+
+    bench = _load_benchmark("gates_vs_nskip")
+    args = ["--checkpoint", checkpoint, "--seeds", "0", "--out", str(tmp_path), "--nskip", "1"]
+    with FolderLock(tmp_path, "another run"), pytest.raises(FolderLockedError, match="another run"):
+        bench.main(args)
+    (tmp_path / "episodes.jsonl").write_text('{"spec": "baseline", "seed": "zero"}\n')
+    with pytest.raises(LoadError, match=r"episodes.jsonl, line 1"):
+        bench.main(args)
+
+
 def test_gates_vs_nskip_calibrates_pairs_and_resumes(checkpoint, tmp_path):
     import csv
 
