@@ -461,8 +461,8 @@ def calibrate_gates(checkpoint: str | os.PathLike, gates: Sequence[str], targets
     each finished pair to ``out/calibration.jsonl`` (key
     :data:`CALIBRATION_KEY`): a rerun skips the pairs there, so an
     interrupted call resumes, and one with more gates or targets adds only
-    those. A log written before the sweep runner (records without
-    ``job_key``) resumes the same way, its records keyed by spec and target. Then
+    those. Records without ``job_key`` resume the same way, keyed by spec
+    and target. Then
     ``calibration.json`` and ``calibration.md`` are written over every
     record of the log.
 

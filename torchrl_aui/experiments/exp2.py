@@ -231,7 +231,7 @@ def read_runs(root: str | os.PathLike, methods: Sequence[str], seeds: Sequence[i
 
 
 METRICS_NEEDED = ("iteration", "episode_reward", "steps", "replans", "plan_time", "gate_time", "iteration_time")
-"""The columns of ``metrics.csv`` the report cannot do without (runs of older versions lack some of the others)."""
+"""The columns of ``metrics.csv`` the report cannot do without; the others may be missing."""
 
 
 def read_metrics(path: str | os.PathLike) -> list[dict[str, float]]:

@@ -518,8 +518,8 @@ class Checkpointing(RunHook):
     def load_state_dict(self, state_dict: dict[str, Any]) -> None:
         """Restores a payload of :meth:`state_dict`; ``ctx.iteration`` becomes the next one to run.
 
-        A payload without ``"hooks"`` (written before they were saved) leaves
-        the hooks as they are, as does one without an entry for a hook.
+        A payload without ``"hooks"`` leaves the hooks as they are, as does
+        one without an entry for a hook.
 
         Raises:
             CheckpointError: the model's parameters do not fit the payload's.
