@@ -187,7 +187,7 @@ def report(out: Path, calibrations: list[dict], episodes: list[dict], fixed_spec
     for spec in fixed_specs:
         name, params = parse_gate_spec(spec)
         if "budget" in params:
-            family = ",".join([name, *(f"{k}={v}" for k, v in params.items() if not k.startswith("budget"))])
+            family = ",".join([name, *(f"{k}={v}" for k, v in params.items() if k != "budget")])
             row(family.replace(",", ":", 1) + " (budget)", params["budget"], spec, "")
         else:
             row(spec + " (fixed)", "", spec, params.get(GATES[name].threshold_name, ""))
