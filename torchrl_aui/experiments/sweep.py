@@ -171,8 +171,9 @@ def _finished(log: Path, key: KeySpec, schema: Mapping[str, Any] | None = None) 
 
     Every record must be a JSON object that meets ``schema`` and holds its
     ``"job_key"``: with ``key`` a list of fields, the canonical JSON of
-    exactly those fields. A record without ``"job_key"`` counts as finished when it holds all of
-    ``key``'s fields; it is keyed by them, and returned with its key added.
+    exactly those fields. A record without ``"job_key"`` counts as finished
+    when it holds all of ``key``'s fields; it is keyed by them, and returned
+    with its key added.
     Anything else is a :class:`~torchrl_aui.io.LoadError` naming the line.
     """
     by_fields = key is not None and not callable(key)
