@@ -146,36 +146,35 @@ def test_a_job_that_kills_its_worker_twice_fails_by_its_key_and_a_rerun_runs_onl
     assert logged(log) == Counter({job_key(job, KEY): 1 for job in jobs})
 
 
-def test_a_killed_ray_worker_has_its_task_retried(tmp_path, monkeypatch):
+@pytest.fixture
+def ray(monkeypatch):
+    """Ray, with this folder importable by its workers; shut down after the test."""
     ray = pytest.importorskip("ray")
     if ray.is_initialized():
         pytest.skip("a Ray instance is already running in this process")
     monkeypatch.setenv("PYTHONPATH", os.pathsep.join(filter(None, [TESTS, os.environ.get("PYTHONPATH")])))
+    yield ray
+    ray.shutdown()
+
+
+QUIET_RAY = {"logging_level": "ERROR", "log_to_driver": False}
+
+
+def test_a_killed_ray_worker_has_its_task_retried(tmp_path, ray):
     calls, log = tmp_path / "calls.txt", tmp_path / "ray.jsonl"
     jobs = make_jobs(calls, settings=("a",), seeds=range(4))
-    try:
-        results = run_sweep(sweep_jobs.kill_once_on_seed, jobs, log, key=KEY, backend="ray", workers=2,
-                            ray_init={"logging_level": "ERROR", "log_to_driver": False})
-    finally:
-        ray.shutdown()
+    results = run_sweep(sweep_jobs.kill_once_on_seed, jobs, log, key=KEY, backend="ray", workers=2,
+                        ray_init=QUIET_RAY)
     assert (tmp_path / "calls.killed").exists()
     assert results == expected(jobs)
     assert logged(log) == Counter({job_key(job, KEY): 1 for job in jobs})
 
 
-def test_ray_backend_gives_the_local_results(tmp_path, monkeypatch):
-    ray = pytest.importorskip("ray")
-    if ray.is_initialized():
-        pytest.skip("a Ray instance is already running in this process")
-    monkeypatch.setenv("PYTHONPATH", os.pathsep.join(filter(None, [TESTS, os.environ.get("PYTHONPATH")])))
+def test_ray_backend_gives_the_local_results(tmp_path, ray):
     calls, log = tmp_path / "calls.txt", tmp_path / "ray.jsonl"
     jobs = make_jobs(calls, seeds=range(2))
-    try:
-        results = run_sweep(sweep_jobs.record_call, jobs, log, key=KEY, backend="ray", workers=2,
-                            ray_init={"logging_level": "ERROR", "log_to_driver": False})
-        assert not ray.is_initialized()  # the runner shut down the instance it started
-    finally:
-        ray.shutdown()
+    results = run_sweep(sweep_jobs.record_call, jobs, log, key=KEY, backend="ray", workers=2, ray_init=QUIET_RAY)
+    assert not ray.is_initialized()  # the runner shut down the instance it started
     assert results == expected(jobs)
     assert os.getpid() not in {pid for *_, pid in sweep_jobs.calls(calls)}
     assert run_sweep(sweep_jobs.record_call, jobs, log, key=KEY, backend="ray") == results  # nothing to run

@@ -431,9 +431,8 @@ class Budget(GateWrapper):
             else:
                 total = td.get(self._keys["episode_fresh_log"]).reshape(-1).to("cpu", torch.float64)
                 count = td.get(self._keys["episode_fresh"]).reshape(-1).to("cpu", torch.float64)
-                fresh = (step.to("cpu") == 1) & (score.to("cpu") > 0)
-                total = total + torch.where(fresh, score.to("cpu", torch.float64).clamp_min(1e-300).log(), 0.0)
-                count = count + fresh.double()
+                fresh, log_score = _fresh_log_scores(step.to("cpu"), score.to("cpu"))
+                total, count = total + log_score, count + fresh.double()
                 shift = total / count.clamp_min(1.0) - ref.fresh_mean_before(steps + 1)
                 shift = torch.where(count > 0, shift, torch.zeros_like(shift))
                 u = (FRESH_PRIOR * self.drift + count * shift) / (FRESH_PRIOR + count)
@@ -454,8 +453,7 @@ class Budget(GateWrapper):
                                  for name in ("episode_steps", "episode_replans", "episode_fresh"))
         fresh_log = _entry(td, self._keys["episode_fresh_log"], reset, torch.float64)
         replan, score = decision.replan.reshape(-1), decision.score.reshape(-1)
-        fresh = (decision.step.reshape(-1) == 1) & (score > 0)
-        log_score = torch.where(fresh, score.double().clamp_min(1e-300).log(), 0.0)
+        fresh, log_score = _fresh_log_scores(decision.step.reshape(-1), score)
         self._open.add(score, decision.forced.reshape(-1), replan, steps, log_score, fresh)
         shape = decision.replan.shape
         state = decision.state
@@ -513,6 +511,12 @@ def _nonnegative(name: str, value: float) -> float:
     if not value >= 0.0:
         raise ValueError(f"Budget: {name} must be >= 0, got {value}")
     return value
+
+
+def _fresh_log_scores(step: torch.Tensor, score: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Which rows judge a fresh plan (one step old, a positive score), and their log scores (0 elsewhere)."""
+    fresh = (step == 1) & (score > 0)
+    return fresh, torch.where(fresh, score.double().clamp_min(1e-300).log(), 0.0)
 
 
 def _entry(td: TensorDictBase, key, reset: torch.Tensor, dtype=torch.long) -> torch.Tensor:
