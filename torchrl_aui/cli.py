@@ -1,13 +1,13 @@
-"""The torchrl-aui command: train, exp1, exp2, calibrate, report.
+"""The torchrl-aui command: train, exp1, exp2, calibrate, compare, report.
 
 Every subcommand spells the shared flags the same way:
 
   --seeds 0 1 2          always a list of seeds
   --gates SPEC ...       gate specs: baseline nskip:n=3 fsa:c=0.9 fut:beta=4,lookahead=1 ...
   --set KEY=VALUE ...    preset fields (train, exp2) or planner sizes (exp1,
-                         calibrate), e.g. --set population=200 particles=10
+                         calibrate, compare), e.g. --set population=200 particles=10
   --backend local|ray, --workers N, --address ADDR
-                         where a sweep's jobs run (exp1, exp2, calibrate)
+                         where a sweep's jobs run (exp1, exp2, calibrate, compare)
   --import MODULE ...    modules that register your own tasks or gates
 
 "python -m torchrl_aui" is the same command; "torchrl-aui COMMAND --help"
@@ -23,14 +23,17 @@ from typing import Sequence
 
 import torch
 
-from .experiments import (DEFAULT_GATES, PLANNER_FIELDS, PRESET_FIELDS, SweepRunner, calibrate_gates, exp2_report,
-                          parse_overrides, run_exp1, run_exp2)
-from .experiments.exp1 import BURN_IN
+from .experiments.calibration import calibrate_gates
+from .experiments.compare import NSKIP, TARGETS, compare_gates
+from .experiments.exp1 import BURN_IN, run_exp1
+from .experiments.exp2 import DEFAULT_GATES, exp2_report, run_exp2
+from .experiments.options import PLANNER_FIELDS, PRESET_FIELDS, parse_overrides
+from .experiments.sweep import SweepRunner
 from .gates import gate_label
 from .tasks import get_task, list_tasks
 
 __all__ = ["main", "build_parser", "COMMANDS", "train_arguments", "exp1_arguments", "exp2_arguments",
-           "calibrate_arguments", "report_arguments", "run_command"]
+           "calibrate_arguments", "compare_arguments", "report_arguments", "run_command"]
 
 
 
@@ -127,6 +130,47 @@ def calibrate_arguments(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
     return p
 
 
+def compare_arguments(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
+    """The flags of ``torchrl-aui compare`` (also ``benchmarks/gates_vs_nskip.py``'s)."""
+    p.add_argument("--checkpoint", required=True, help="a checkpoint written by train")
+    p.add_argument("--gates", nargs="*", default=[], metavar="FAMILY",
+                   help="gate families, specs without their threshold, calibrated to every --targets rate, "
+                        "e.g. spread fut:lookahead=1 fsa")
+    p.add_argument("--targets", type=float, nargs="+", default=list(TARGETS), metavar="RATE",
+                   help=f"target replanning rates (default: {' '.join(map(str, TARGETS))})")
+    p.add_argument("--fixed", nargs="*", default=[], metavar="SPEC",
+                   help="full gate specs run as they are, without calibration: the paper's rows "
+                        "(fut:beta=4,lookahead=1) or budgets (spread:budget=0.2)")
+    p.add_argument("--nskip", type=int, nargs="+", default=list(NSKIP), metavar="N",
+                   help=f"the N-Skip curve every row is compared with (default: {' '.join(map(str, NSKIP))})")
+    _seeds(p, list(range(10)))
+    _sets(p, PLANNER_FIELDS, "planner sizes of the checkpoint's preset")
+    p.add_argument("--grid", type=float, nargs="*", default=[], metavar="THRESHOLD",
+                   help="instead of a search per target: run every family once at each of these thresholds on "
+                        "the calibration episodes and choose each target's by a monotone fit of all of them")
+    p.add_argument("--grid-gates", nargs="*", default=[], metavar="FAMILY",
+                   help="the --gates families that --grid calibrates (default: all); the others are searched "
+                        "per target")
+    p.add_argument("--calibration-episodes", type=int, default=4, help="episodes per calibration run (default 4)")
+    p.add_argument("--calibration-iterations", type=int, default=5,
+                   help="search runs per family and target at most (default 5)")
+    p.add_argument("--calibration-seed", type=int, default=0, help="seed of the calibration episodes (default 0)")
+    p.add_argument("--tolerance", type=float, default=0.02, help="a search stops within this of the target")
+    p.add_argument("--initial", type=float, default=None,
+                   help="first threshold of every search (default: the gate's initial_threshold)")
+    p.add_argument("--initial-from", default=None, metavar="CSV",
+                   help="beta_for_rate.csv of benchmarks/gate_readings.py: its open-loop threshold for a family "
+                        "and target, where it has one, is the first one tried")
+    p.add_argument("--burn-in", type=int, default=BURN_IN, metavar="EPISODES",
+                   help=f"unscored episodes a budgeted gate runs before each scored one (default {BURN_IN})")
+    p.add_argument("--phase-split", type=int, default=50,
+                   help="the table splits replanning and reward at this step (Cartpole: the swing-up is over by 50)")
+    p.add_argument("--out", default="runs/compare", help="folder of the logs, table.csv, table.md and the figure")
+    p.add_argument("--csv", default=None, help="also write table.csv to this path")
+    SweepRunner.add_arguments(p)
+    return p
+
+
 def report_arguments(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
     """The flags of ``torchrl-aui report`` (also ``examples/exp2_report.py``'s)."""
     p.add_argument("--runs", required=True, help="the --out folder of exp2")
@@ -182,6 +226,18 @@ def _calibrate(args) -> None:
     print(table.markdown(), end="")
 
 
+def _compare(args) -> None:
+    result = compare_gates(args.checkpoint, args.gates, out=args.out, targets=args.targets, fixed=args.fixed,
+                           nskip=args.nskip, seeds=args.seeds, planner=parse_overrides(args.sets, PLANNER_FIELDS),
+                           grid=args.grid, grid_gates=args.grid_gates, calibration_episodes=args.calibration_episodes,
+                           calibration_iterations=args.calibration_iterations, calibration_seed=args.calibration_seed,
+                           tolerance=args.tolerance, initial=args.initial, initial_from=args.initial_from,
+                           phase_split=args.phase_split, burn_in=args.burn_in, runner=SweepRunner.from_args(args))
+    if args.csv:
+        Path(args.csv).write_text((result.out / "table.csv").read_text())
+    print(result.markdown(), end="")
+
+
 def _report(args) -> None:
     print(exp2_report(args.runs, args.out, baseline=args.baseline, keep_runs=args.keep_runs).markdown, end="")
 
@@ -199,6 +255,11 @@ COMMANDS = {
                   "fresh episodes",
                   "torchrl-aui calibrate --checkpoint runs/pets_cartpole/seed0/checkpoint.pt "
                   "--gates fut:lookahead=1 fsa --targets 0.3 0.15 --out runs/calibration"),
+    "compare": (compare_arguments, _compare, "gates at calibrated replanning rates against N-Skip at the same "
+                "rate, paired by seed: does a gate beat the schedule?",
+                "torchrl-aui compare --checkpoint runs/pets_cartpole/seed0/checkpoint.pt --gates spread "
+                "fut:lookahead=1 --targets 0.3 0.2 0.1 --fixed spread:budget=0.2 --seeds 0 1 2 3 4 --workers 2 "
+                "--out runs/compare_cartpole"),
     "report": (report_arguments, _report, "the table and figure of Experiment II runs",
                "torchrl-aui report --runs runs/exp2_cartpole --out docs/results/exp2_cartpole"),
 }
