@@ -78,8 +78,11 @@ def test_compare_calibrates_pairs_and_resumes(checkpoint, tmp_path, capsys):
     assert float(rows[2]["replan_rate"]) == pytest.approx(sum(e["replans"] / e["steps"] for e in gap_eps) / 2)
     assert (out / "reward_vs_rate.png").stat().st_size > 0
     assert json.loads((out / "config.json").read_text())["task"] == "test_point1d"
+    (stack,) = _lines(out / "provenance.jsonl")
+    assert stack["jobs"] == 2 + 14 and stack["packages"]["torch"]
     cli.main(args)  # resumes: nothing is rerun
     assert len((out / "episodes.jsonl").read_text().splitlines()) == 14
+    assert len(_lines(out / "provenance.jsonl")) == 1
     assert len((out / "calibration.jsonl").read_text().splitlines()) == 2
     with pytest.raises(SystemExit):
         cli.main([*args, "--set", "population=12", "elites=3"])
@@ -126,6 +129,7 @@ def test_compare_remakes_the_committed_spread_cartpole_table_from_its_episodes(t
                            grid=[0.03, 0.04, 0.05, 0.065, 0.08, 0.1, 0.13, 0.16, 0.2, 0.25, 0.32, 0.4],
                            seeds=range(10), phase_split=30)
     assert (tmp_path / "table.md").read_text() == (spread / "table.md").read_text()
+    assert not (tmp_path / "provenance.jsonl").exists()  # nothing ran
     committed = list(csv.DictReader(open(RESULTS / "gates_spread_cartpole.csv")))
     assert len(result.rows) == len(committed) == 6
     for new, old in zip(result.rows, committed):

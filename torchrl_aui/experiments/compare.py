@@ -27,9 +27,11 @@ local processes or Ray):
    (:func:`~torchrl_aui.analysis.paired_vs_nskip`): ``table.csv``
    (:data:`COLUMNS`), ``table.md`` and ``reward_vs_rate.png``.
 
-A folder holds one checkpoint and planner (``config.json``). When every job
-of a call is already logged, the checkpoint is not opened, so a committed
-folder's table can be made again without its model.
+A folder holds one checkpoint and planner (``config.json``). Every call that
+runs jobs appends the stack they ran on (:func:`~torchrl_aui.io.provenance`,
+with the number of jobs) to ``provenance.jsonl``. When every job of a call
+is already logged, the checkpoint is not opened, so a committed folder's
+table can be made again without its model.
 """
 from __future__ import annotations
 
@@ -49,7 +51,7 @@ from ..analysis import paired_vs_nskip
 from ..factory import make_planner
 from ..gates import GATES, gate_label, make_gate, parse_gate_spec
 from ..gates.calibrate import pooled_threshold
-from ..io import NUMBER, FolderLock, append_jsonl, read_json, read_jsonl
+from ..io import NUMBER, FolderLock, append_jsonl, provenance, read_json, read_jsonl
 from ..tasks import make_env
 from ..viz.tables import markdown_table
 from ..viz.versus_nskip import plot_versus_nskip
@@ -299,7 +301,9 @@ def compare_gates(checkpoint: str | os.PathLike, gates: Sequence[str] = (), *, o
         jobs = episode_jobs(checkpoint, specs, seeds, planner, burn_in=burn_in)
         setup.need_checkpoint(jobs, log, EPISODE_KEY, EPISODE_SCHEMA)
         episodes = runner.run(run_episode, jobs, log, key=EPISODE_KEY, schema=EPISODE_SCHEMA,
-                              desc="episodes", guard=lock.check)
+                              desc="episodes", guard=lock.check, on_result=setup.count)
+        if setup.ran:
+            append_jsonl(out / "provenance.jsonl", {"jobs": setup.ran, **provenance()})
         task = config.get("task") or _task_name(setup)
         rows = _report(out, calibrations, episodes, fixed, nskip_specs, task, phase_split)
     return Comparison(rows, calibrations, out)
@@ -313,6 +317,10 @@ class _Setup:
     out: Path
     guard: Any
     loaded: bool = False
+    ran: int = 0
+
+    def count(self, job, record) -> None:
+        self.ran += 1
 
     def need_checkpoint(self, jobs, log, key, schema) -> None:
         """Raises FileNotFoundError when some job is not in ``log`` and the checkpoint is missing."""
@@ -329,7 +337,8 @@ class _Setup:
 
     def run(self, fn, jobs, log, key, desc) -> list[dict]:
         self.need_checkpoint(jobs, log, key, CALIBRATION_RECORD)
-        return self.runner.run(fn, jobs, log, key=key, schema=CALIBRATION_RECORD, desc=desc, guard=self.guard)
+        return self.runner.run(fn, jobs, log, key=key, schema=CALIBRATION_RECORD, desc=desc, guard=self.guard,
+                               on_result=self.count)
 
 
 def _check_config(out: Path, checkpoint: str, planner: dict) -> dict:
