@@ -21,6 +21,7 @@ from conftest import ROOT
 
 import torchrl_aui
 from torchrl_aui.cli import build_parser
+from torchrl_aui.cli import main as cli_main
 from torchrl_aui.gates import GATES, gate_label, make_gate
 from torchrl_aui.tasks import get_task
 from torchrl_aui.tasks.task import _REGISTRY
@@ -75,9 +76,9 @@ def test_write_your_own_gate(tutorial):
     namespace = tutorial("custom_gate.md")
     assert namespace["calibration"].threshold > 0
     lines = commands(TUTORIALS / "custom_gate.md")
-    assert [line[0] for line in lines] == ["train", "calibrate", "exp1"]
+    assert [line[0] for line in lines] == ["train", "calibrate", "exp1", "compare"]
     labels = []
-    for words in lines:
+    for words in lines[:3]:
         args = build_parser().parse_args(words)
         GATES.pop("errratio", None)
         sys.modules.pop("mygates", None)
@@ -89,6 +90,22 @@ def test_write_your_own_gate(tutorial):
             labels.append(gate_label(spec))
             assert make_gate(spec).threshold_name in ("n", "ratio")
     assert "ERR2.50" in labels
+
+
+def test_write_your_own_gate_ends_with_the_comparison_that_decides(tutorial, checkpoint, capsys):
+    """The page's last command, run as written but on the toy task's model, with one seed and a short N-Skip curve."""
+    tutorial("custom_gate.md")
+    words = commands(TUTORIALS / "custom_gate.md")[-1]
+    args = build_parser().parse_args(words)
+    assert args.imports == ["mygates"] and args.gates == ["errratio"] and args.seeds == list(range(10))
+    GATES.pop("errratio", None)
+    sys.modules.pop("mygates", None)
+    at = words.index("--checkpoint") + 1
+    words[at] = checkpoint
+    cli_main([*words, "--seeds", "0", "1", "--nskip", "1", "2", "4", "--calibration-episodes", "1",
+              "--calibration-iterations", "2", "--workers", "1"])
+    table = capsys.readouterr().out
+    assert table.count("| errratio |") == 2 and "| baseline |" in table
 
 
 def test_bring_your_own_task(tutorial):
