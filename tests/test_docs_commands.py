@@ -1,4 +1,4 @@
-"""Every command line quoted in README.md and docs/*.md parses with the current parsers.
+"""Every command line quoted in README.md, docs/*.md, docs/results/*.md and docs/tutorials/*.md parses.
 
 What is checked: the lines of fenced code blocks and the inline code spans
 that start with ``torchrl-aui ``, ``python -m torchrl_aui ``,
@@ -41,7 +41,7 @@ import pytest
 from conftest import ROOT, load_script
 
 from torchrl_aui import cli
-from torchrl_aui.experiments import PLANNER_FIELDS, parse_overrides
+from torchrl_aui.experiments.options import PLANNER_FIELDS, parse_overrides
 
 PREFIXES = ("torchrl-aui ", "python -m torchrl_aui ", "python examples/", "python benchmarks/")
 PLACEHOLDER = re.compile(r"\.\.\.|…|<[^<>]+>|(?<![$\w/-])[A-Z][A-Z0-9_]+(?![\w-])")
@@ -199,7 +199,8 @@ def check(command: Command) -> None:
             raise AssertionError(f"{where}: {err}") from err
 
 
-DOCS = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
+DOCS = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md")), *sorted((ROOT / "docs" / "results").glob("*.md")),
+        *sorted((ROOT / "docs" / "tutorials").glob("*.md"))]
 ALL = [c for doc in DOCS for c in extract(doc.read_text(encoding="utf-8"), str(doc.relative_to(ROOT)))]
 CHECKED = [c for c in ALL if skip_reason(c) is None]
 SKIPPED = [(c, skip_reason(c)) for c in ALL if skip_reason(c) is not None]

@@ -3,7 +3,7 @@
 :func:`plan_against_reality` repeats the Experiment I episode of a (checkpoint,
 gate spec, seed) job exactly as :func:`~torchrl_aui.experiments.run_episode`
 runs it (same model, planner sizes, gate learnt through
-:func:`~torchrl_aui.experiments.pretrained_gate`, env seed ``10000 + seed``,
+:func:`~torchrl_aui.experiments.pretrained.pretrained_gate`, env seed ``10000 + seed``,
 torch seeded by ``seed``, one torch thread), so it earns the same reward, and
 returns the rollout with the figure of
 :func:`torchrl_aui.viz.plans.plot_plan_against_reality`.
@@ -50,6 +50,7 @@ from ..viz.plans import (PROJECTION_OBS_LOC, PROJECTION_OBS_MODEL_SCALE, PROJECT
 from ..tasks import make_env
 from .exp1 import ENV_SEED_OFFSET
 from .options import check_planner
+from ..training.checkpoint import load_checkpoint
 from .pretrained import pretrained, pretrained_gate
 
 __all__ = ["RngTape", "reproject", "episode_rollout", "plan_against_reality", "plan_figure_name", "score_threshold"]
@@ -227,6 +228,12 @@ def plan_figure_name(spec: str, seed: int, xlim: tuple[float, float] | None = No
     return re.sub(r"[^A-Za-z0-9.]+", "_", spec.replace("=", "")).strip("_") + f"_seed{seed}{steps}.png"
 
 
+def model_name(checkpoint: str | os.PathLike) -> str:
+    """What a checkpoint's model is, for a figure's title: its task, training episodes and seed (not its path)."""
+    ckpt = load_checkpoint(checkpoint)
+    return f"{ckpt['task']} after {ckpt['iteration']} planner episodes, training seed {ckpt['seed']}"
+
+
 def plan_against_reality(checkpoint: str | os.PathLike, spec: str, seed: int, *,
                          planner: Mapping[str, Any] | None = None, out: str | os.PathLike | None = None,
                          dims: Sequence[int] | Sequence[tuple[int, str]] | None = None,
@@ -238,7 +245,7 @@ def plan_against_reality(checkpoint: str | os.PathLike, spec: str, seed: int, *,
         checkpoint: a checkpoint of :func:`~torchrl_aui.training.train`.
         spec: the gate spec (``"baseline"``, ``"nskip:n=3"``, ``"fut:beta=4,lookahead=1"``...).
         seed: the episode seed (env seed ``10000 + seed``).
-        planner: planner-size overrides (:data:`~torchrl_aui.experiments.PLANNER_FIELDS`).
+        planner: planner-size overrides (:data:`~torchrl_aui.experiments.options.PLANNER_FIELDS`).
         out: a folder (the figure is saved there as :func:`plan_figure_name`
             names it) or a ``.png`` path; None: not saved.
         dims, dim_names: the state dims drawn; default the task's
@@ -263,7 +270,7 @@ def plan_against_reality(checkpoint: str | os.PathLike, spec: str, seed: int, *,
     sizes = ", ".join(f"{k} {v}" for k, v in check_planner(planner).items()) or "preset planner"
     title = (f"{gate_label(spec)} on {loaded.task.name}, seed {seed}: reward {float(td['next', 'reward'].sum()):.1f}, "
              f"{replans} replans in {T} steps ({100 * replans / T:.0f} %)\ngate {spec}; planner: {sizes}\n"
-             f"model: {checkpoint}")
+             f"model: {model_name(checkpoint)}")
     if dims is None:
         dims = default_dims(loaded.task.name, td[K.OBSERVATION].shape[-1])
     threshold = score_threshold(gate)
