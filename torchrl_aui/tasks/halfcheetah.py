@@ -85,6 +85,14 @@ PAPER_PRESET = Preset(
     iterations=5, particles=20, hidden=200, num_layers=4,
     weight_decays=PETS_DECAYS_4X200, online_episodes=300,
 )
+# The recipe that trains on one CPU core (docs/results/halfcheetah.md): iCEM's 100 candidates decaying by 1.25
+# over 3 iterations (244 per plan against the paper CEM's 2500), 5 particles, the 3x200 ensemble; 133 ms per plan
+# against 161 ms for the `cpu` CEM (one thread, AMD EPYC). Trained with a 50 % Spread budget for data collection.
+ICEM_CPU_PRESET = Preset(
+    task_horizon=1000, plan_horizon=30, population=100, elites=10,
+    iterations=3, particles=5, hidden=200, num_layers=3,
+    weight_decays=DECAYS_3X200, online_episodes=100, planner="icem",
+)
 
 HALFCHEETAH = register_task(
     Task(
@@ -99,6 +107,6 @@ HALFCHEETAH = register_task(
         action_low=-1.0,
         action_high=1.0,
         description="PETS HalfCheetah: run forward, 1000 steps, dt 0.05",
-        presets={"cpu": CPU_PRESET, "paper": PAPER_PRESET},
+        presets={"cpu": CPU_PRESET, "paper": PAPER_PRESET, "icem_cpu": ICEM_CPU_PRESET},
     )
 )
