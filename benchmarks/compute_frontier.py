@@ -53,8 +53,8 @@ import sys
 from pathlib import Path
 
 from torchrl_aui.analysis import relative_reward
-from torchrl_aui.experiments import SweepRunner, parse_overrides, run_exp1
-from torchrl_aui.experiments.options import PLANNER_FIELDS
+from torchrl_aui.experiments import SweepRunner, run_exp1
+from torchrl_aui.experiments.options import PLANNER_FIELDS, parse_overrides
 from torchrl_aui.gates import gate_label
 
 

@@ -21,7 +21,7 @@ from collections import defaultdict
 
 import torch
 
-from torchrl_aui.experiments import PLANNER_FIELDS, check_planner, parse_overrides
+from torchrl_aui.experiments.options import PLANNER_FIELDS, check_planner, parse_overrides
 from torchrl_aui.factory import make_planner
 from torchrl_aui.gated import GatedPlanner
 from torchrl_aui.gates import FUT

@@ -35,7 +35,7 @@ import numpy as np
 import torch
 
 from torchrl_aui import keys as K
-from torchrl_aui.experiments import PLANNER_FIELDS, check_planner, parse_overrides
+from torchrl_aui.experiments.options import PLANNER_FIELDS, check_planner, parse_overrides
 from torchrl_aui.factory import make_planner
 from torchrl_aui.gated import GatedPlanner
 from torchrl_aui.gates import GATES, Probe, ReplanGate, make_gate, parse_gate_spec

@@ -37,8 +37,8 @@ import statistics
 from pathlib import Path
 
 from torchrl_aui.analysis import paired_vs_nskip
-from torchrl_aui.experiments import SweepRunner, parse_overrides, run_exp1
-from torchrl_aui.experiments.options import PLANNER_FIELDS
+from torchrl_aui.experiments import SweepRunner, run_exp1
+from torchrl_aui.experiments.options import PLANNER_FIELDS, parse_overrides
 
 SIZE = {"particles": 10}
 SETTINGS = {

@@ -52,8 +52,7 @@ from torchrl.modules import CEMPlanner as StockCEMPlanner
 
 from torchrl_aui.factory import make_model, make_planner
 from torchrl_aui.planners import CEMPlanner, EnsembleModelEnv, imagine
-from torchrl_aui.experiments import parse_overrides
-from torchrl_aui.experiments.options import PLANNER_FIELDS
+from torchrl_aui.experiments.options import PLANNER_FIELDS, parse_overrides
 from torchrl_aui.planners import ensemble_planner as base_module
 from torchrl_aui.tasks.task import get_task
 

@@ -17,7 +17,8 @@ import tempfile
 import time
 from pathlib import Path
 
-from torchrl_aui.experiments import PLANNER_FIELDS, SweepRunner, check_planner, parse_overrides, run_exp1
+from torchrl_aui.experiments import SweepRunner, run_exp1
+from torchrl_aui.experiments.options import PLANNER_FIELDS, check_planner, parse_overrides
 
 
 def build_parser() -> argparse.ArgumentParser:

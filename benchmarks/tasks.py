@@ -41,7 +41,7 @@ from pathlib import Path
 import torch
 
 from torchrl_aui.cli import PRESET_FIELDS
-from torchrl_aui.experiments import parse_overrides
+from torchrl_aui.experiments.options import parse_overrides
 from torchrl_aui.io import read_json
 from torchrl_aui.tasks import get_task, make_env
 from torchrl_aui.training import train

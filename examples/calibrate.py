@@ -25,7 +25,8 @@ from __future__ import annotations
 import argparse
 
 from torchrl_aui.cli import calibrate_arguments
-from torchrl_aui.experiments import PLANNER_FIELDS, SweepRunner, calibrate_gates, parse_overrides
+from torchrl_aui.experiments import SweepRunner, calibrate_gates
+from torchrl_aui.experiments.options import PLANNER_FIELDS, parse_overrides
 
 
 def main(argv=None):

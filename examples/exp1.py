@@ -17,7 +17,8 @@ from __future__ import annotations
 import argparse
 
 from torchrl_aui.cli import exp1_arguments
-from torchrl_aui.experiments import PLANNER_FIELDS, SweepRunner, parse_overrides, run_exp1
+from torchrl_aui.experiments import SweepRunner, run_exp1
+from torchrl_aui.experiments.options import PLANNER_FIELDS, parse_overrides
 
 
 def main(argv=None):

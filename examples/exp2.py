@@ -22,7 +22,8 @@ from __future__ import annotations
 import argparse
 
 from torchrl_aui.cli import PRESET_FIELDS, exp2_arguments
-from torchrl_aui.experiments import SweepRunner, parse_overrides, run_exp2
+from torchrl_aui.experiments import SweepRunner, run_exp2
+from torchrl_aui.experiments.options import parse_overrides
 
 
 def main(argv=None):

@@ -15,8 +15,9 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from torchrl_aui.experiments import (PLANNER_FIELDS, parse_overrides, plan_against_reality, plan_figure_name, pretrained,
-                                     score_threshold)
+from torchrl_aui.experiments import plan_against_reality, pretrained
+from torchrl_aui.experiments.options import PLANNER_FIELDS, parse_overrides
+from torchrl_aui.experiments.replay import plan_figure_name, score_threshold
 from torchrl_aui.gates import gate_label, make_gate
 from torchrl_aui.viz.plans import plot_plan_overview
 

@@ -14,8 +14,11 @@ import torch
 from conftest import ROOT, load_script
 
 import torchrl_aui.experiments.exp1 as exp1_lib
-from torchrl_aui.experiments import (EPISODE_KEY, KEY_FIELD, TABLE_COLUMNS, JobError, SweepRunner, gate_family, parse_planner,
-                                     plan_ages, pretrained, pretrained_gate, run_episode, run_exp1)
+from torchrl_aui.experiments import JobError, SweepRunner, pretrained, run_episode, run_exp1
+from torchrl_aui.experiments.exp1 import EPISODE_KEY, TABLE_COLUMNS, gate_family, plan_ages
+from torchrl_aui.experiments.options import parse_planner
+from torchrl_aui.experiments.pretrained import pretrained_gate
+from torchrl_aui.experiments.sweep import KEY_FIELD
 from torchrl_aui.gates import FSA
 from torchrl_aui.io import read_jsonl
 

@@ -11,8 +11,9 @@ from conftest import load_script
 import torchrl_aui.experiments.calibration as calibration
 import torchrl_aui.experiments.exp2 as exp2
 from torchrl_aui.analysis import MissingRunsError
-from torchrl_aui.experiments import (CalibrationTable, Exp2Report, calibrate_gates, exp2_report, paper_online_row,
-                                     read_calibration, run_exp2)
+from torchrl_aui.experiments import CalibrationTable, Exp2Report, calibrate_gates, exp2_report, run_exp2
+from torchrl_aui.experiments.calibration import read_calibration
+from torchrl_aui.experiments.paper_online import paper_online_row
 from torchrl_aui.gated import GatedPlanner
 from torchrl_aui.gates import GATES, make_gate
 from torchrl_aui.io import LoadError, read_jsonl

@@ -13,7 +13,8 @@ from torchrl_aui import make_env
 from torchrl_aui.factory import make_planner
 from torchrl_aui.gated import GATE_STEPS, GatedPlanner
 from torchrl_aui.experiments import calibrate_threshold
-from torchrl_aui.gates import CB, FSA, FUT, NSkip, ReplanGate, pooled_threshold
+from torchrl_aui.gates import CB, FSA, FUT, NSkip, ReplanGate
+from torchrl_aui.gates.calibrate import pooled_threshold
 from torchrl_aui.planners.icem import PLAN_ELITES
 from torchrl_aui.models import ProbabilisticEnsemble
 from torchrl_aui.planners import CEMPlanner, EnsembleModelEnv, ICEMPlanner

@@ -12,8 +12,9 @@ from tensordict import TensorDict
 
 from torchrl_aui import keys as K
 from torchrl_aui.gates import (BICHO, CB, FSA, FUT, Budget, MaxAge, NSkip, Probe, ReplanGate, ReturnGap, Spread, Warmup,
-                               gaussian_kl, make_gate)
+                               make_gate)
 from torchrl_aui.gates.calibrate import pooled_threshold, threshold_for_rate
+from torchrl_aui.gates.projection import gaussian_kl
 from torchrl_aui.models import ProbabilisticEnsemble
 from torchrl_aui.planners import CEMPlanner, EnsembleModelEnv, ICEMPlanner
 

@@ -9,8 +9,8 @@ from conftest import load_script
 from tensordict import TensorDict
 
 from torchrl_aui import keys as K
-from torchrl_aui.experiments import (RngTape, episode_rollout, plan_against_reality, plan_figure_name, reproject,
-                                     run_episode)
+from torchrl_aui.experiments import plan_against_reality, run_episode
+from torchrl_aui.experiments.replay import RngTape, episode_rollout, plan_figure_name, reproject
 from torchrl_aui.gates import make_gate
 from torchrl_aui.gates.projection import gaussian_kl
 from torchrl_aui.viz.plans import (PROJECTION_KEYS, PROJECTION_OBS_LOC, PROJECTION_OBS_MODEL_SCALE,

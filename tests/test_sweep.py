@@ -14,8 +14,8 @@ from pathlib import Path
 import pytest
 import sweep_jobs
 
-from torchrl_aui.experiments import KEY_FIELD, JobError, SweepRunner, example_job, job_key, run_sweep
-from torchrl_aui.experiments.sweep import _start_ray
+from torchrl_aui.experiments import JobError, SweepRunner, run_sweep
+from torchrl_aui.experiments.sweep import KEY_FIELD, _start_ray, example_job, job_key
 from torchrl_aui.io import LoadError, read_jsonl
 
 TESTS = str(Path(__file__).resolve().parent)

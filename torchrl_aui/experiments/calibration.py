@@ -2,8 +2,8 @@
 
 :func:`calibrate_threshold` runs rollouts of a gated planner and moves one
 gate hyper-parameter until the rate is reached; the per-run arithmetic is in
-:mod:`torchrl_aui.gates.calibrate` (:func:`~torchrl_aui.gates.threshold_for_rate`,
-:func:`~torchrl_aui.gates.pooled_threshold`).
+:mod:`torchrl_aui.gates.calibrate` (:func:`~torchrl_aui.gates.calibrate.threshold_for_rate`,
+:func:`~torchrl_aui.gates.calibrate.pooled_threshold`).
 
 :func:`calibrate_gates` is the calibration experiment on a pre-trained
 checkpoint: one :func:`calibrate_job` per (gate spec, target), run and
@@ -25,7 +25,8 @@ from torchrl.envs import EnvBase
 
 from ..factory import make_planner
 from ..gated import GatedPlanner
-from ..gates import GATES, ReplanGate, gate_label, make_gate, parse_gate_spec, pooled_threshold, threshold_for_rate
+from ..gates import GATES, ReplanGate, gate_label, make_gate, parse_gate_spec
+from ..gates.calibrate import pooled_threshold, threshold_for_rate
 from ..io import NUMBER, FolderLock, read_jsonl
 from ..tasks import make_env
 from ..viz.tables import markdown_table
@@ -153,7 +154,7 @@ def calibrate_threshold(
         seed: the seed of every run's episodes; ``None`` lets the runs draw
             new episodes from the env's and torch's current generators.
         pool: choose among the tried thresholds by
-            :func:`~torchrl_aui.gates.pooled_threshold` (an isotonic fit of
+            :func:`~torchrl_aui.gates.calibrate.pooled_threshold` (an isotonic fit of
             every run's rate against its threshold) instead of the run
             closest to the target. A threshold that makes an episode fail can
             replan as often as a stricter one that does not, so single runs
@@ -310,7 +311,7 @@ def calibrate_job(job: Mapping[str, Any]) -> dict:
         job: ``checkpoint`` (path), ``spec`` (a gate spec without its
             threshold), ``target`` (rate), ``episodes``, ``iterations``,
             ``check_episodes``; optional ``planner`` (preset overrides of
-            :data:`PLANNER_FIELDS`) and ``verbose`` (print every search run).
+            :data:`~torchrl_aui.experiments.options.PLANNER_FIELDS`) and ``verbose`` (print every search run).
 
     Returns:
         The record: ``spec``, ``gate`` (label at the chosen threshold),
@@ -480,7 +481,7 @@ def calibrate_gates(checkpoint: str | os.PathLike, gates: Sequence[str], targets
         iterations: search runs at most.
         check_episodes: episodes of the chosen threshold on seeds
             :data:`CHECK_SEED0`, ``CHECK_SEED0 + 1``...
-        planner: overrides of the checkpoint preset's :data:`PLANNER_FIELDS`,
+        planner: overrides of the checkpoint preset's :data:`~torchrl_aui.experiments.options.PLANNER_FIELDS`,
             e.g. ``{"population": 200}``; a folder holds one planner's calibrations.
         runner: where the jobs run; default one job at a time in this process.
             With ``runner.progress``, every search run and finished pair is printed.

@@ -292,7 +292,7 @@ def run_exp1(checkpoint: str | os.PathLike, gates: Sequence[str] | None, seeds: 
         seeds: the episode seeds (env seed ``10000 + seed``).
         out: the folder of ``episodes.jsonl``, the tables and the figures.
         planner: planner sizes replacing the checkpoint preset's, fields of
-            :data:`PLANNER_FIELDS`.
+            :data:`~torchrl_aui.experiments.options.PLANNER_FIELDS`.
         runner: where the episodes run; default: in this process.
         paper: the paper's rows by label for the table's ``paper`` columns;
             default: the task's in :data:`~torchrl_aui.experiments.paper.PAPER`.

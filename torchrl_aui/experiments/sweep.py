@@ -35,7 +35,8 @@ parallel). Run one driver per log at a time.
 
 Examples:
     >>> import pathlib, tempfile
-    >>> from torchrl_aui.experiments import SweepRunner, example_job
+    >>> from torchrl_aui.experiments import SweepRunner
+    >>> from torchrl_aui.experiments.sweep import example_job
     >>> log = pathlib.Path(tempfile.mkdtemp()) / "sweep.jsonl"
     >>> jobs = [{"setting": s, "seed": seed} for s in ("a", "b") for seed in (0, 1)]
     >>> runner = SweepRunner()  # local, one worker: in this process

@@ -312,7 +312,7 @@ class Budget(GateWrapper):
 
     * ``theta`` is read off a *reference*, the last ``memory`` episodes: the
       score that would have replanned ``rate`` of their steps, forced
-      replans included (:func:`~torchrl_aui.gates.threshold_for_rate`). It
+      replans included (:func:`~torchrl_aui.gates.calibrate.threshold_for_rate`). It
       changes only between episodes.
     * ``u`` follows the model within an episode. With ``follow="spending"``,
       ``u = drift + gain * (c - e) / (rate * T)``: ``c`` is what the row has

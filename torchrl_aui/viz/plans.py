@@ -15,7 +15,7 @@
 * the re-projections a projection gate (FUT, BICHO, ReturnGap) compared the
   plan with, when the rollout holds the optional ``("gate", "projection", ...)``
   keys of this module (see :data:`PROJECTION_KEYS`; the gates do not write
-  them, :func:`torchrl_aui.experiments.reproject` recomputes them after the
+  them, :func:`torchrl_aui.experiments.replay.reproject` recomputes them after the
   episode);
 * markers at the replanning steps: filled where the gate was consulted and
   refused the plan, hollow where the replan was forced (first step, plan used
@@ -67,7 +67,7 @@ PETS Cartpole observes ``[x, θ, ẋ, θ̇]`` (``torchrl_aui.tasks.cartpole``).
 """
 
 # Optional keys holding the re-projections a projection gate compared against, one row per env step.
-# They are not written by the gates; torchrl_aui.experiments.reproject recomputes them after an episode.
+# They are not written by the gates; torchrl_aui.experiments.replay.reproject recomputes them after an episode.
 PROJECTION_STEP: NestedKey = ("gate", "projection", "step")
 """``[T, 1]`` int64: the judged plan's candidate index ``i`` (actions of it executed so far); -1 where not judged."""
 PROJECTION_OBS_LOC: NestedKey = ("gate", "projection", "obs", "loc")
