@@ -271,3 +271,27 @@ def test_budget_online_compares_budgets_with_nskip_and_pets(tmp_path, capsys):
     assert figure.stat().st_size > 0 and rates.rates(tmp_path / "runs", "NSKIP2").shape == (2, 4)
     with pytest.raises(SystemExit, match="is not FOLDER:LABEL"):
         rates.main(["--out", str(tmp_path / "x.png"), "--panel", "tiny", "NSKIP2"])
+
+
+def test_halfcheetah_report_reads_each_seeds_metrics_as_far_as_it_got(tmp_path, capsys):
+    import csv
+
+    bench = _load_benchmark("halfcheetah")
+    for seed, rewards in ((0, [-300.0, -80.0, 120.0]), (1, [-250.0])):
+        (tmp_path / f"seed{seed}").mkdir()
+        with open(tmp_path / f"seed{seed}" / "metrics.csv", "w", newline="") as f:
+            writer = csv.DictWriter(f, fieldnames=["iteration", "episode_reward", "replan_rate", "plan_flops",
+                                                   "plan_time", "train_time", "episode_time", "wall_time", "steps"])
+            writer.writeheader()
+            for i, reward in enumerate(rewards):
+                writer.writerow({"iteration": i, "episode_reward": reward, "replan_rate": 0.5 if i else 0.0,
+                                 "plan_flops": 1e9 * i, "plan_time": 10.0 * i, "train_time": 1.0,
+                                 "episode_time": 11.0, "wall_time": 3600.0 * (i + 1), "steps": 1000})
+    table = bench.main(["--runs", str(tmp_path), "--out", str(tmp_path / "report")])
+    assert "| 0 | 2 | 120.0 | 2 | 0.500 | 3.00 |" in table
+    assert "| 1 | 0 |  |  |  | 1.00 |" in table
+    rows = list(csv.DictReader(open(tmp_path / "report" / "learning.csv")))
+    assert [(r["seed"], r["iteration"]) for r in rows] == [("0", "0"), ("0", "1"), ("0", "2"), ("1", "0")]
+    assert (tmp_path / "report" / "learning.png").stat().st_size > 0
+    with pytest.raises(SystemExit, match="train first"):
+        bench.main(["--runs", str(tmp_path / "none")])

@@ -1,0 +1,95 @@
+"""The HalfCheetah learning curves of the CPU recipe: reward against episode and against wall time, per seed.
+
+    torchrl-aui train --task pets_halfcheetah --preset icem_cpu --gates spread:budget=0.5 --seeds 0 \\
+        --out runs/halfcheetah --resume --keep-checkpoints 25 50 75 100
+    python benchmarks/halfcheetah.py --runs runs/halfcheetah --out docs/results/halfcheetah
+
+Reads every ``<runs>/seed<k>/metrics.csv`` (as far as each run has got: the
+training resumes where it stopped) and writes ``learning.csv`` (seed,
+episode, reward, replanning rate, planning FLOPs, plan / train / episode
+time, cumulative wall time), ``learning.png`` (reward against episode and
+against wall time, with the paper's PETS and a quarter of it) and prints
+the table of every seed's best episode so far.
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+from pathlib import Path
+
+from torchrl_aui.viz.style import new_figure, save_figure
+from torchrl_aui.viz.tables import markdown_table
+
+PAPER_PETS = 12764.0
+"""The paper's Experiment I PETS reward on HalfCheetah (its appendix table)."""
+
+COLUMNS = ("seed", "iteration", "episode_reward", "replan_rate", "plan_flops", "plan_time", "train_time",
+           "episode_time", "wall_time")
+
+
+def read_runs(runs: Path) -> dict[int, list[dict]]:
+    """``{seed: metrics rows}`` of every ``seed<k>`` run under ``runs``, numbers as floats."""
+    out = {}
+    for path in sorted(runs.glob("seed*/metrics.csv")):
+        seed = int(path.parent.name.removeprefix("seed"))
+        with open(path, newline="") as f:
+            out[seed] = [{k: float(v) for k, v in row.items() if k in COLUMNS} for row in csv.DictReader(f)]
+    return out
+
+
+def write(curves: dict[int, list[dict]], out: Path) -> str:
+    """``learning.csv`` and ``learning.png`` in ``out``; returns the markdown table of the best episodes."""
+    out.mkdir(parents=True, exist_ok=True)
+    with open(out / "learning.csv", "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=list(COLUMNS))
+        writer.writeheader()
+        for seed, rows in curves.items():
+            for row in rows:
+                writer.writerow({**{k: row.get(k) for k in COLUMNS}, "seed": seed, "iteration": int(row["iteration"])})
+    fig = new_figure((12, 4.2))
+    by_episode, by_time = fig.subplots(1, 2, sharey=True)
+    for seed, rows in curves.items():
+        rewards = [r["episode_reward"] for r in rows]
+        by_episode.plot([int(r["iteration"]) for r in rows], rewards, marker="o", ms=2, label=f"seed {seed}")
+        by_time.plot([r["wall_time"] / 3600 for r in rows], rewards, marker="o", ms=2, label=f"seed {seed}")
+    for ax in (by_episode, by_time):
+        ax.axhline(PAPER_PETS / 4, color="gray", ls="--", lw=1, label="a quarter of the paper's PETS (3191)")
+        ax.grid(alpha=0.3)
+    by_episode.set_xlabel("episode (0 = random; 1000 steps each)")
+    by_episode.set_ylabel("episode reward")
+    by_time.set_xlabel("wall time [h] (one torch thread, shared CPU)")
+    by_episode.legend(fontsize=8)
+    by_episode.set_title("PETS HalfCheetah, iCEM 100x3, 50 % Spread budget")
+    save_figure(fig, out / "learning.png")
+    table = []
+    for seed, rows in curves.items():
+        planner = rows[1:]
+        best = max(planner, key=lambda r: r["episode_reward"]) if planner else None
+        table.append([seed, len(planner), f"{best['episode_reward']:.1f}" if best else "",
+                      int(best["iteration"]) if best else "",
+                      f"{sum(r['replan_rate'] for r in planner) / len(planner):.3f}" if planner else "",
+                      f"{rows[-1]['wall_time'] / 3600:.2f}"])
+    return markdown_table(["seed", "planner episodes", "best reward", "at episode", "mean replanning rate",
+                           "wall time [h]"], table)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The command-line flags."""
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--runs", default="runs/halfcheetah", help="the --out folder of the training runs")
+    p.add_argument("--out", default="runs/halfcheetah/report")
+    return p
+
+
+def main(argv=None) -> str:
+    args = build_parser().parse_args(argv)
+    curves = read_runs(Path(args.runs))
+    if not curves:
+        raise SystemExit(f"no seed<k>/metrics.csv under {args.runs}; train first (see this script's docstring)")
+    table = write(curves, Path(args.out))
+    print(table, end="")
+    return table
+
+
+if __name__ == "__main__":
+    main()
