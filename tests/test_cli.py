@@ -38,7 +38,8 @@ def test_every_subcommand_help_shows_an_example(name, capsys):
 
 @pytest.mark.parametrize("name", [n for n in COMMANDS if n != "report"])
 def test_seeds_is_a_list_gates_and_set_are_spelled_alike(name):
-    required = {"exp1": ["--checkpoint", "m.pt"], "calibrate": ["--checkpoint", "m.pt"]}.get(name, [])
+    required = {"exp1": ["--checkpoint", "m.pt"], "calibrate": ["--checkpoint", "m.pt"],
+                "compare": ["--checkpoint", "m.pt"]}.get(name, [])
     args = build_parser().parse_args([name, *required, "--gates", "baseline", "nskip:n=3",
                                       "--set", "population=20", "--set", "elites=4"])
     assert args.gates == ["baseline", "nskip:n=3"] and args.sets == ["population=20", "elites=4"]
@@ -52,7 +53,7 @@ def test_the_command_is_installed():
     (script,) = [e for e in entry_points(group="console_scripts") if e.name == "torchrl-aui"]
     assert script.value == "torchrl_aui.cli:main"
     out = subprocess.run([sys.executable, "-m", "torchrl_aui", "--help"], capture_output=True, text=True, check=True)
-    assert "train, exp1, exp2, calibrate, report" in out.stdout
+    assert "train, exp1, exp2, calibrate, compare, report" in out.stdout
 
 
 def test_bad_input_exits_with_its_message(checkpoint, tmp_path, capsys):
