@@ -37,7 +37,7 @@ def test_compare_holds_its_folder_and_checks_its_logs(checkpoint, tmp_path):
 
 @pytest.mark.parametrize("kwargs, error, match", [
     ({"gates": ["nosuch"]}, KeyError, "unknown gate 'nosuch'"),
-    ({"gates": ["spread:tau=0.1"]}, ValueError, "sets 'tau', which calibration chooses"),
+    ({"gates": ["spread:tau=0.1"]}, ValueError, "sets 'tau', the threshold that calibration chooses"),
     ({"gates": ["nskip"], "targets": [0.0]}, ValueError, r"a rate must be a number in \(0, 1\]"),
     ({"targets": 0.2}, TypeError, "non-empty list of rates"),
     ({"seeds": 3}, TypeError, "not a count"),

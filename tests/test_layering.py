@@ -11,7 +11,7 @@ ROOT = Path(__file__).resolve().parents[1] / "torchrl_aui"
 # rank of each top-level component; a module may import components of a strictly lower rank
 # (and its own component). Siblings of one rank must not import each other.
 LAYERS = {
-    "keys": 0, "io": 0, "processing": 0,
+    "keys": 0, "io": 0, "processing": 0, "moved": 0,
     "analysis": 1, "viz": 1,
     "models": 2, "tasks": 2,
     "planners": 3,

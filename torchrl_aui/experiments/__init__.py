@@ -18,9 +18,8 @@ submodules: :mod:`~torchrl_aui.experiments.exp1`,
 :mod:`~torchrl_aui.experiments.paper` and
 :mod:`~torchrl_aui.experiments.paper_online`.
 """
-import importlib as _importlib
-import warnings as _warnings
 
+from ..moved import moved_names
 from .calibration import CalibrationResult, CalibrationTable, calibrate_gates, calibrate_threshold
 from .compare import Comparison, compare_gates
 from .diagnostics import collect_pets_episodes, open_loop_error
@@ -84,13 +83,4 @@ _MOVED = {
     "replay": ("RngTape", "episode_rollout", "plan_figure_name", "reproject", "score_threshold"),
     "sweep": ("BACKENDS", "KEY_FIELD", "example_job", "job_key"),
 }
-_MOVED_FROM = {name: module for module, names in _MOVED.items() for name in names}
-
-
-def __getattr__(name: str):
-    module = _MOVED_FROM.get(name)
-    if module is None:
-        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-    _warnings.warn(f"{__name__}.{name} is not part of the package's API: import it from {__name__}.{module}",
-                   DeprecationWarning, stacklevel=2)
-    return getattr(_importlib.import_module(f"{__name__}.{module}"), name)
+__getattr__ = moved_names(__name__, _MOVED)

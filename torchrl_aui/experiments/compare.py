@@ -55,7 +55,7 @@ from ..io import NUMBER, FolderLock, append_jsonl, provenance, read_json, read_j
 from ..tasks import make_env
 from ..viz.tables import markdown_table
 from ..viz.versus_nskip import plot_versus_nskip
-from .calibration import calibrate_threshold
+from .calibration import _calibration_spec, calibrate_threshold
 from .exp1 import BURN_IN, EPISODE_KEY, EPISODE_SCHEMA, _check_log_burn_in, episode_jobs, run_episode
 from .options import check_log_planner, check_planner, check_seeds
 from .paper import PAPER
@@ -170,16 +170,7 @@ def _phases(episodes: Sequence[Mapping], split: int) -> dict:
 
 def _check_family(family: str, value) -> None:
     """Fails early on a bad family: unknown gate, no threshold, the threshold set, or a bad option."""
-    name, params = parse_gate_spec(family)
-    if name not in GATES:
-        raise KeyError(f"gate family {family!r}: unknown gate {name!r}; known gates: {sorted(GATES)}")
-    threshold = GATES[name].threshold_name
-    if not threshold:
-        raise ValueError(f"gate family {family!r}: {GATES[name].__name__} has no threshold to calibrate; "
-                         f"give it as a fixed spec instead")
-    if threshold in params:
-        raise ValueError(f"gate family {family!r} sets {threshold!r}, which calibration chooses; leave it out "
-                         f"or give the spec as a fixed one")
+    name, params = _calibration_spec(family)
     make_gate(with_threshold(family, GATES[name].initial_threshold if value is None else value))
 
 

@@ -10,9 +10,8 @@ and :func:`~torchrl_aui.gates.calibrate.pooled_threshold`, the divergence
 :func:`~torchrl_aui.gates.projection.gaussian_kl` and the key names
 :data:`~torchrl_aui.gates.gate.GATE_KEY_NAMES`.
 """
-import importlib as _importlib
-import warnings as _warnings
 
+from ..moved import moved_names
 from .gate import GateDecision, ReplanGate
 from .bicho import BICHO
 from .cb import CB
@@ -57,13 +56,4 @@ __all__ = [
 # with a DeprecationWarning naming the submodule to import them from.
 _MOVED = {"gate": ("GATE_KEY_NAMES",), "calibrate": ("pooled_threshold", "threshold_for_rate"),
           "projection": ("gaussian_kl",)}
-_MOVED_FROM = {name: module for module, names in _MOVED.items() for name in names}
-
-
-def __getattr__(name: str):
-    module = _MOVED_FROM.get(name)
-    if module is None:
-        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-    _warnings.warn(f"{__name__}.{name} is not part of the package's API: import it from {__name__}.{module}",
-                   DeprecationWarning, stacklevel=2)
-    return getattr(_importlib.import_module(f"{__name__}.{module}"), name)
+__getattr__ = moved_names(__name__, _MOVED)

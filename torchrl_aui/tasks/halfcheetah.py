@@ -86,8 +86,8 @@ PAPER_PRESET = Preset(
     weight_decays=PETS_DECAYS_4X200, online_episodes=300,
 )
 # The recipe that trains on one CPU core (docs/results/halfcheetah.md): iCEM's 100 candidates decaying by 1.25
-# over 3 iterations (244 per plan against the paper CEM's 2500), 5 particles, the 3x200 ensemble; 133 ms per plan
-# against 161 ms for the `cpu` CEM (one thread, AMD EPYC). Trained with a 50 % Spread budget for data collection.
+# over 3 iterations, 5 particles, the 3x200 ensemble: 7.0e9 model FLOPs and 0.13 s per plan (one thread, AMD EPYC)
+# against the `cpu` CEM's 8.3e9 and 0.15 s. Trained with a 50 % Spread budget for data collection.
 ICEM_CPU_PRESET = Preset(
     task_horizon=1000, plan_horizon=30, population=100, elites=10,
     iterations=3, particles=5, hidden=200, num_layers=3,
