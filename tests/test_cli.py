@@ -64,6 +64,17 @@ def test_bad_input_exits_with_its_message(checkpoint, tmp_path, capsys):
     assert "torchrl-aui exp1: error: --set: unknown field 'hidden'; accepted: plan_horizon" in capsys.readouterr().err
 
 
+@pytest.mark.parametrize("command, extra", [("exp1", ["--gates", "baseline", "--seeds", "0"]),
+                                            ("compare", ["--nskip", "1", "--seeds", "0"]),
+                                            ("calibrate", ["--gates", "fsa"])])
+def test_a_missing_checkpoint_exits_with_its_message(command, extra, tmp_path, capsys):
+    with pytest.raises(SystemExit) as info:
+        main([command, "--checkpoint", str(tmp_path / "nosuch.pt"), *extra, "--out", str(tmp_path / "out")])
+    assert info.value.code == 2
+    last = capsys.readouterr().err.strip().splitlines()[-1]
+    assert last.startswith(f"torchrl-aui {command}: error: ") and "nosuch.pt" in last
+
+
 def test_exp1_from_the_command_line_is_the_library_call(checkpoint, tmp_path):
     library = run_exp1(checkpoint, GATES_SWEPT, [0, 1], out=tmp_path / "library", plots=False)
     main(["exp1", "--checkpoint", checkpoint, "--gates", *GATES_SWEPT, "--seeds", "0", "1",

@@ -30,6 +30,7 @@ from .experiments.exp2 import DEFAULT_GATES, exp2_report, run_exp2
 from .experiments.options import PLANNER_FIELDS, PRESET_FIELDS, parse_overrides
 from .experiments.sweep import SweepRunner
 from .gates import gate_label
+from .io import FolderLockedError, LoadError
 from .tasks import get_task, list_tasks
 
 __all__ = ["main", "build_parser", "COMMANDS", "train_arguments", "exp1_arguments", "exp2_arguments",
@@ -291,12 +292,13 @@ def run_command(name: str, args: argparse.Namespace) -> None:
 
 
 def main(argv: Sequence[str] | None = None) -> None:
-    """The ``torchrl-aui`` entry point; a bad argument exits with its message (status 2)."""
+    """The ``torchrl-aui`` entry point; a bad argument, a missing or unreadable file or a folder in use exits
+    with its message (status 2)."""
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
         run_command(args.command, args)
-    except (ValueError, KeyError, TypeError) as err:
+    except (ValueError, KeyError, TypeError, LoadError, FolderLockedError, FileNotFoundError) as err:
         parser.exit(2, f"torchrl-aui {args.command}: error: {err.args[0] if err.args else err}\n")
 
 

@@ -327,6 +327,8 @@ class _Setup:
         self.loaded = True
 
     def run(self, fn, jobs, log, key, desc) -> list[dict]:
+        if not jobs:
+            return []
         self.need_checkpoint(jobs, log, key, CALIBRATION_RECORD)
         return self.runner.run(fn, jobs, log, key=key, schema=CALIBRATION_RECORD, desc=desc, guard=self.guard,
                                on_result=self.count)
