@@ -11,7 +11,7 @@ from torchrl.envs import EnvBase, InitTracker, SerialEnv, TransformedEnv
 from torchrl_aui import keys as K
 from torchrl_aui import make_env
 from torchrl_aui.factory import make_planner
-from torchrl_aui.gated import GATE_STEPS, GatedPlanner
+from torchrl_aui.gated import GATE_REFRESH, GATE_STEPS, GatedPlanner
 from torchrl_aui.experiments import calibrate_threshold
 from torchrl_aui.gates import CB, FSA, FUT, NSkip, ReplanGate
 from torchrl_aui.gates.calibrate import pooled_threshold
@@ -430,3 +430,80 @@ def test_calibrate_bad_input():
         calibrate_threshold(ToyEnv(), tiny_planner(), CB, 0.0, initial=1.0)
     with pytest.raises(TypeError, match="ReplanGate"):
         calibrate_threshold(ToyEnv(), tiny_planner(), lambda c: None, 0.5, initial=1.0)
+
+
+# ------------------------------------------------------------------ refresh
+def _with_refresh(kind="icem", gate=None, refresh_gate=None, population=4):
+    from torchrl_aui.gated import Refresh
+
+    planner = tiny_planner(kind=kind)
+    cheap = PLANNERS[kind](planner.env, planning_horizon=H, population=population, elites=2, iterations=1)
+    return GatedPlanner(planner, gate if gate is not None else NSkip(3),
+                        Refresh(cheap, refresh_gate if refresh_gate is not None else NSkip(0)))
+
+
+@both_planners
+def test_refresh_renews_the_kept_rows_with_the_cheap_planner_and_counts_it_apart(kind):
+    gp = _with_refresh(kind)
+    env = gp.prepare_env(ToyEnv(noise=(0.1, 0.1), lengths=(1000, 1000)))
+    td = env.rollout(9, gp)
+    refreshed = td[K.GATE_REFRESH].squeeze(-1)
+    first = torch.arange(9) == 0
+    assert torch.equal(replans(td), first.expand(2, 9))  # N-Skip(3) never sees a plan older than one step
+    assert torch.equal(refreshed, (~first).expand(2, 9))  # every kept row is refreshed (refresh gate N-Skip(0))
+    assert not (refreshed & replans(td)).any()
+    assert (td[K.PLAN_STEP] == 0).all()  # a refreshed row acts on its new plan's first step
+    c = gp.counters
+    assert (c["replans"], c["refreshes"], c["plan_calls"], c["refresh_calls"]) == (2, 16, 1, 8)
+    per_refresh, per_plan = c["refresh_flops"] / c["refresh_calls"], c["plan_flops"] / c["plan_calls"]
+    assert 0 < per_refresh < per_plan  # 4 candidates against 8
+    assert c["refresh_time"] > 0 and GATE_REFRESH in gp.out_keys
+
+
+def test_a_refresh_moves_the_kept_plan_and_leaves_the_other_rows_alone():
+    gp = _with_refresh("icem", refresh_gate=NSkip(1))
+    env = gp.prepare_env(ToyEnv(noise=(0.1, 0.1), lengths=(1000, 1000)))
+    td = env.rollout(4, gp)
+    refreshed = td[K.GATE_REFRESH].squeeze(-1)
+    assert refreshed[:, 2].all() and not refreshed[:, 1].any()  # N-Skip(1): every other step
+    kept, renewed = td[K.PLAN_ACTION][:, 1], td[K.PLAN_ACTION][:, 2]
+    assert torch.equal(td[K.PLAN_ACTION][:, 0], kept)  # a kept plan is not touched
+    assert not torch.equal(renewed[:, :-2], kept[:, 2:])  # the refresh re-optimised the shifted plan
+
+
+def test_refresh_rows_decide_alone_in_a_batch():
+    gp = _with_refresh("cem")
+    env = gp.prepare_env(ToyEnv(noise=(0.1, 0.1), lengths=(3, 1000)))
+    td = env.rollout(6, gp, break_when_any_done=False)
+    replanned, refreshed = replans(td), td[K.GATE_REFRESH].squeeze(-1)
+    assert replanned[0, 3] and not replanned[1, 3]  # row 0 was reset after 3 steps, row 1 was not
+    assert refreshed[1, 3] and not refreshed[0, 3]
+    assert torch.equal(replanned | refreshed, torch.ones_like(replanned).index_fill_(1, torch.tensor([0]), True))
+
+
+def test_without_refresh_nothing_of_it_is_written_or_counted():
+    gp = GatedPlanner(tiny_planner(), NSkip(1))
+    td = gp.prepare_env(ToyEnv()).rollout(3, gp)
+    assert K.GATE_REFRESH not in td.keys(True) and "refreshes" not in gp.counters
+    assert K.GATE_REFRESH not in gp.out_keys
+
+
+def test_refresh_refuses_a_planner_or_gate_that_cannot_refresh():
+    from torchrl_aui.gated import Refresh
+    from torchrl_aui.gates import Budget, Spread
+
+    planner = tiny_planner(kind="cem")
+    same = CEMPlanner(planner.env, planning_horizon=H, population=4, elites=2, iterations=1)
+    with pytest.raises(TypeError, match="must be a CEMPlanner"):
+        GatedPlanner(planner, NSkip(3), Refresh(ICEMPlanner(planner.env, planning_horizon=H, population=4,
+                                                            elites=2, iterations=1), NSkip(0)))
+    with pytest.raises(ValueError, match="horizon and key names"):
+        GatedPlanner(planner, NSkip(3), Refresh(CEMPlanner(planner.env, planning_horizon=H - 1, population=4,
+                                                           elites=2, iterations=1), NSkip(0)))
+    other = tiny_planner(kind="cem")
+    with pytest.raises(ValueError, match="the same object"):
+        GatedPlanner(planner, NSkip(3), Refresh(other, NSkip(0)))
+    with pytest.raises(ValueError, match="keeps per-row state or learns online"):
+        GatedPlanner(planner, NSkip(3), Refresh(same, Budget(Spread(0.1), 0.2)))
+    with pytest.raises(TypeError, match="must be a Refresh"):
+        GatedPlanner(planner, NSkip(3), (same, NSkip(0)))

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import time
+from dataclasses import dataclass
 
 import torch
 from tensordict import TensorDictBase
@@ -14,10 +15,38 @@ from . import keys as K
 from .gates.gate import ReplanGate
 from .planners.cem import check_finite_observation
 
-__all__ = ["GatedPlanner", "GATE_STEPS"]
+__all__ = ["GatedPlanner", "Refresh", "GATE_STEPS", "GATE_REFRESH"]
 
 GATE_STEPS: NestedKey = K.GATE_STEPS
 """Default key of the per-step run-length diagnostic written by :class:`GatedPlanner`."""
+
+GATE_REFRESH: NestedKey = K.GATE_REFRESH
+"""Default key of the per-step refresh flag written by a :class:`GatedPlanner` with a :class:`Refresh`."""
+
+
+@dataclass(frozen=True)
+class Refresh:
+    """A third decision between keeping the plan and replanning: re-optimise the kept plan cheaply.
+
+    Of the rows that the gated planner's gate trusts, those that ``gate``
+    would replan are *refreshed*: ``planner``, a cheaper planner of the same
+    class over the same model (e.g. iCEM with a small population and one
+    iteration), plans them from their current state, warm-started from the
+    kept plan shifted by the steps executed (and iCEM's kept elites), as a
+    replan is. A refreshed row then acts on the new plan from its first
+    step, so the gates judge it as a new plan (its age restarts, also for
+    N-Skip). Rows that replan are never refreshed.
+
+    Args:
+        planner: the refresh planner: the gated planner's class, horizon,
+            key names and model, fewer candidates or iterations.
+        gate: which kept rows to refresh, e.g. ``NSkip(1)`` (every other
+            step) or the gated planner's gate at a lower threshold; a gate
+            that keeps no per-row state and does not learn online.
+    """
+
+    planner: object
+    gate: ReplanGate
 
 
 class GatedPlanner(TensorDictModuleBase):
@@ -56,6 +85,13 @@ class GatedPlanner(TensorDictModuleBase):
     planner or gate without a ``"flops"`` counter), ``plan_time``,
     ``gate_time`` and ``time`` (seconds).
 
+    With a :class:`Refresh`, rows the gate keeps may be refreshed instead:
+    re-planned by a cheaper planner, warm-started from the kept plan. They
+    are flagged in ``("gate", "refresh")`` and counted apart: ``refreshes``,
+    ``refresh_calls``, ``refresh_model_rows``, ``refresh_flops`` and
+    ``refresh_time`` (the refresh gate's own work is in ``gate_*``). Without
+    one, nothing of it is written or counted.
+
     Args:
         planner: a :class:`~torchrl_aui.planners.CEMPlanner` (or an object
             with the same ``keys``, ``horizon``, ``counters``, ``action_key``,
@@ -63,6 +99,7 @@ class GatedPlanner(TensorDictModuleBase):
         gate: a :class:`~torchrl_aui.gates.ReplanGate`; gates that re-project
             (FUT, BICHO) are bound to ``planner`` (one bound to another
             planner is refused).
+        refresh: a :class:`Refresh`, or ``None`` (keep or replan only).
 
     Examples:
         >>> import torch
@@ -86,7 +123,7 @@ class GatedPlanner(TensorDictModuleBase):
         (2, 6, 12)
     """
 
-    def __init__(self, planner, gate: ReplanGate):
+    def __init__(self, planner, gate: ReplanGate, refresh: Refresh | None = None):
         super().__init__()
         if not isinstance(gate, ReplanGate):
             raise TypeError(f"gate must be a ReplanGate, got {type(gate).__name__}")
@@ -98,77 +135,116 @@ class GatedPlanner(TensorDictModuleBase):
                 )
         self.planner = planner
         self.gate = gate
+        self.refresh = refresh
         self._steps_key = K.DEFAULT_KEYS["steps"]
+        self._refresh_key = K.DEFAULT_KEYS["refresh"]
+        if refresh is not None:
+            self._check_refresh(refresh)
         self._check_compatible()
+        for g in self._gates():
+            self._bind(g)
+        if refresh is not None:
+            self.refresh_planner = refresh.planner
+            self.refresh_gate = refresh.gate
+        self.reset_counters()
+
+    def _bind(self, gate: ReplanGate) -> None:
         if gate.needs_planner:
             bound = getattr(gate, "planner", None)
             if bound is None:
-                gate.bind(planner)
-            elif bound is not planner:
+                gate.bind(self.planner)
+            elif bound is not self.planner:
                 raise ValueError(
                     f"{type(gate).__name__} is bound to another planner than the one it gates; "
                     f"build it without planner= and GatedPlanner binds its own"
                 )
-        self.reset_counters()
+
+    def _check_refresh(self, refresh: Refresh) -> None:
+        if not isinstance(refresh, Refresh):
+            raise TypeError(f"refresh must be a Refresh, got {type(refresh).__name__}")
+        cheap, gate = refresh.planner, refresh.gate
+        if not isinstance(gate, ReplanGate):
+            raise TypeError(f"Refresh.gate must be a ReplanGate, got {type(gate).__name__}")
+        if gate.primer_specs() or gate.episode_specs() or gate.learns_online:
+            raise ValueError(f"Refresh.gate {type(gate).__name__} keeps per-row state or learns online; a "
+                             f"refresh gate must do neither (N-Skip, Spread, FSA, CB, FUT, BICHO qualify)")
+        if type(cheap) is not type(self.planner):
+            raise TypeError(f"Refresh.planner must be a {type(self.planner).__name__} like the gated planner, "
+                            f"got {type(cheap).__name__}")
+        if cheap.horizon != self.planner.horizon or cheap.keys != self.planner.keys:
+            raise ValueError("Refresh.planner must have the gated planner's horizon and key names")
+        if getattr(cheap, "model", None) is not getattr(self.planner, "model", None):
+            raise ValueError("Refresh.planner must plan over the gated planner's model (the same object)")
 
     # ------------------------------------------------------------------ keys
     def _check_compatible(self) -> None:
         """What the shared key names cannot guarantee: a planner and a gate renamed apart, and a gate
         reading an entry that this planner does not write."""
-        pkeys, gkeys = self.planner.keys, self.gate.keys
-        for name in self.gate.used_key_names:
-            if name in pkeys and pkeys[name] != gkeys[name]:
-                raise ValueError(
-                    f"key mismatch for {name!r}: the planner uses {pkeys[name]!r} but "
-                    f"{type(self.gate).__name__} reads {gkeys[name]!r}; rename both with "
-                    f"GatedPlanner.set_keys({name}=...)"
-                )
-        written = set(self.planner.out_keys)
-        for name in self.gate.required:
-            key = gkeys[name]
-            if name != "observation" and key not in written:
-                raise ValueError(
-                    f"{type(self.gate).__name__} needs {key!r} ({name!r}) but "
-                    f"{type(self.planner).__name__} does not write it (its out_keys: "
-                    f"{sorted(map(str, written))})"
-                )
+        pkeys, written = self.planner.keys, set(self.planner.out_keys)
+        for gate in self._gates():
+            gkeys = gate.keys
+            for name in gate.used_key_names:
+                if name in pkeys and pkeys[name] != gkeys[name]:
+                    raise ValueError(
+                        f"key mismatch for {name!r}: the planner uses {pkeys[name]!r} but "
+                        f"{type(gate).__name__} reads {gkeys[name]!r}; rename both with "
+                        f"GatedPlanner.set_keys({name}=...)"
+                    )
+            for name in gate.required:
+                key = gkeys[name]
+                if name != "observation" and key not in written:
+                    raise ValueError(
+                        f"{type(gate).__name__} needs {key!r} ({name!r}) but "
+                        f"{type(self.planner).__name__} does not write it (its out_keys: "
+                        f"{sorted(map(str, written))})"
+                    )
+
+    def _gates(self) -> tuple[ReplanGate, ...]:
+        return (self.gate, *((self.refresh.gate,) if self.refresh is not None else ()))
+
+    def _planners(self) -> tuple:
+        return (self.planner, *((self.refresh.planner,) if self.refresh is not None else ()))
 
     def set_keys(self, **kwargs: NestedKey) -> "GatedPlanner":
         """Renames keys in the planner and the gate together.
 
         Names are the planner's and the gate's key names, plus ``steps`` for
-        the run-length diagnostic.
+        the run-length diagnostic and ``refresh`` for the refresh flag; a
+        :class:`Refresh`'s planner and gate are renamed with them.
         """
         pkeys, gkeys = self.planner.keys, self.gate.keys
         for name, key in kwargs.items():
-            if name == "steps":
-                self._steps_key = key
+            if name in ("steps", "refresh"):
+                setattr(self, f"_{name}_key", key)
                 continue
             if name not in pkeys and name not in gkeys:
                 raise KeyError(
                     f"GatedPlanner.set_keys: unknown key name {name!r}; valid names: "
-                    f"{sorted(set(pkeys) | set(gkeys) | {'steps'})}"
+                    f"{sorted(set(pkeys) | set(gkeys) | {'steps', 'refresh'})}"
                 )
-            if name in pkeys:
-                self.planner.set_keys(**{name: key})
-            if name in gkeys:
-                self.gate.set_keys(**{name: key})
+            for planner in self._planners():
+                if name in planner.keys:
+                    planner.set_keys(**{name: key})
+            for gate in self._gates():
+                if name in gate.keys:
+                    gate.set_keys(**{name: key})
         self._check_compatible()
         return self
 
     @property
     def keys(self) -> dict[str, NestedKey]:
-        """All key names in use: the planner's, the gate's, and ``steps``."""
-        return {**self.planner.keys, **self.gate.keys, "steps": self._steps_key}
+        """All key names in use: the planner's, the gate's, ``steps`` and ``refresh``."""
+        return {**self.planner.keys, **self.gate.keys, "steps": self._steps_key, "refresh": self._refresh_key}
 
     @property
     def in_keys(self) -> list[NestedKey]:
-        return list(dict.fromkeys(list(self.planner.in_keys) + list(self.gate.in_keys)))
+        return list(dict.fromkeys([k for m in (*self._planners(), *self._gates()) for k in m.in_keys]))
 
     @property
     def out_keys(self) -> list[NestedKey]:
+        extra = [self._refresh_key] if self.refresh is not None else []
         return list(dict.fromkeys(list(self.planner.out_keys) + list(self.gate.out_keys)
-                                  + [self._steps_key]))
+                                  + [self._steps_key] + extra))
 
     # ----------------------------------------------------------------- state
     def make_tensordict_primer(self) -> TensorDictPrimer:
@@ -215,6 +291,9 @@ class GatedPlanner(TensorDictModuleBase):
             "plan_model_rows": 0, "gate_model_rows": 0, "plan_time": 0.0, "gate_time": 0.0,
             "time": 0.0, "plan_flops": 0, "gate_flops": 0,
         }
+        if self.refresh is not None:
+            self.counters.update({"refreshes": 0, "refresh_calls": 0, "refresh_model_rows": 0,
+                                  "refresh_flops": 0, "refresh_time": 0.0})
 
     @property
     def replan_rate(self) -> float:
@@ -223,28 +302,46 @@ class GatedPlanner(TensorDictModuleBase):
         return self.counters["replans"] / steps if steps else float("nan")
 
     # --------------------------------------------------------------- acting
+    def _decide(self, gate: ReplanGate, tensordict: TensorDictBase):
+        """``gate``'s decision, its time and model work added to the ``gate_*`` counters."""
+        start = time.perf_counter()
+        rows, flops = gate.counters["model_rows"], gate.counters.get("flops", 0)
+        decision = gate.decide(tensordict)
+        c = self.counters
+        c["gate_time"] += time.perf_counter() - start
+        c["gate_model_rows"] += gate.counters["model_rows"] - rows
+        c["gate_flops"] += gate.counters.get("flops", 0) - flops
+        return decision
+
     @torch.no_grad()
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         start = time.perf_counter()
-        gate_rows, gate_flops = self.gate.counters["model_rows"], self.gate.counters.get("flops", 0)
-        decision = self.gate.decide(tensordict)
+        decision = self._decide(self.gate, tensordict)
         self.gate.write(tensordict, decision)
-        gate_done = time.perf_counter()
-        c = self.counters
-        c["gate_time"] += gate_done - start
-        c["gate_model_rows"] += self.gate.counters["model_rows"] - gate_rows
-        c["gate_flops"] += self.gate.counters.get("flops", 0) - gate_flops
-
         batch = tensordict.batch_size
         n = tensordict.numel()
         replan = decision.replan.reshape(n)
+        renew = replan
+        if self.refresh is not None:
+            refresh = self._decide(self.refresh_gate, tensordict).replan.reshape(n) & ~replan
+            tensordict.set(self._refresh_key, refresh.reshape(*batch, 1))
+            renew = replan | refresh
+        c = self.counters
+        gate_done = time.perf_counter()
         num = int(replan.sum())
         if num:
-            self._replan(tensordict, replan, num, n)
+            self._plan(self.planner, tensordict, replan, num, n, "plan")
         c["plan_time"] += time.perf_counter() - gate_done
+        if self.refresh is not None:
+            refresh_start = time.perf_counter()
+            count = int(refresh.sum())
+            if count:
+                self._plan(self.refresh_planner, tensordict, refresh, count, n, "refresh")
+            c["refreshes"] += count
+            c["refresh_time"] += time.perf_counter() - refresh_start
 
         pkeys = self.planner.keys
-        step = torch.where(replan, torch.zeros_like(replan, dtype=torch.long), decision.step.reshape(n))
+        step = torch.where(renew, torch.zeros_like(replan, dtype=torch.long), decision.step.reshape(n))
         plan = tensordict.get(pkeys["plan_action"])
         H, A = plan.shape[-2:]
         action = plan.reshape(n, H, A).gather(1, step.view(n, 1, 1).expand(n, 1, A)).squeeze(1)
@@ -258,8 +355,8 @@ class GatedPlanner(TensorDictModuleBase):
         c["time"] += time.perf_counter() - start
         return tensordict
 
-    def _replan(self, td: TensorDictBase, replan: torch.Tensor, num: int, n: int) -> None:
-        planner = self.planner
+    def _plan(self, planner, td: TensorDictBase, replan: torch.Tensor, num: int, n: int, level: str) -> None:
+        """Runs ``planner`` on the rows of ``replan`` (``num`` of ``n``), counting its work as ``level``."""
         counters = planner.counters
         rows_before, flops_before = counters["model_rows"], counters.get("flops", 0)
         if num == n:
@@ -280,7 +377,9 @@ class GatedPlanner(TensorDictModuleBase):
                     full = full.reshape(n, *value.shape[1:]).clone()
                 full[rows] = value.to(full.dtype)
                 td.set(key, full.reshape(*td.batch_size, *value.shape[1:]))
-        self.counters["plan_calls"] += 1
-        self.counters["plan_rows"] += num
-        self.counters["plan_model_rows"] += counters["model_rows"] - rows_before
-        self.counters["plan_flops"] += counters.get("flops", 0) - flops_before
+        c = self.counters
+        c[f"{level}_calls"] += 1
+        if level == "plan":
+            c["plan_rows"] += num
+        c[f"{level}_model_rows"] += counters["model_rows"] - rows_before
+        c[f"{level}_flops"] += counters.get("flops", 0) - flops_before

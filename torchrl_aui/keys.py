@@ -27,6 +27,7 @@ key                                       shape           meaning
 ``("plan", "elites")``                    ``[*B,K,H,A]``  iCEM's kept elites (its warm start)
 ``("gate", "replan")``                    ``[*B, 1]``     this step called the planner
 ``("gate", "score")``                     ``[*B, 1]``     the gate's statistic (NaN when not computed)
+``("gate", "refresh")``                   ``[*B, 1]``     this step refreshed the kept plan (with a refresh)
 ``("gate", "steps_since_replan")``        ``[*B, 1]``     actions of the previous plan executed before now
 ``("gate", "episode", "steps")``          ``[*B, 1]``     steps of this episode before now (a budget's)
 ``("gate", "episode", "replans")``        ``[*B, 1]``     replans of this episode before now (a budget's)
@@ -55,6 +56,7 @@ PLAN_ELITES = ("plan", "elites")
 
 GATE_REPLAN = ("gate", "replan")
 GATE_SCORE = ("gate", "score")
+GATE_REFRESH = ("gate", "refresh")
 GATE_STEPS = ("gate", "steps_since_replan")
 GATE_EPISODE_STEPS = ("gate", "episode", "steps")
 GATE_EPISODE_REPLANS = ("gate", "episode", "replans")
@@ -76,6 +78,7 @@ DEFAULT_KEYS: dict = {
     "reward_scale": PLAN_REWARD_SCALE,
     "replan": GATE_REPLAN,
     "score": GATE_SCORE,
+    "refresh": GATE_REFRESH,
     "steps": GATE_STEPS,
     "episode_steps": GATE_EPISODE_STEPS,
     "episode_replans": GATE_EPISODE_REPLANS,
