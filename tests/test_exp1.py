@@ -220,3 +220,18 @@ def test_a_budget_is_burnt_in_once_per_process_and_every_seed_starts_from_the_sa
         run_exp1(checkpoint, ["spread:budget=0.3,budget_min_scores=3"], [0, 1], out=tmp_path, burn_in=2)
     with pytest.raises(ValueError, match="burn_in must be an integer >= 0"):
         run_episode({**job, "burn_in": -1})
+
+
+def test_an_episode_with_a_refresh_records_what_the_refresh_did(checkpoint):
+    job = {"checkpoint": checkpoint, "spec": "nskip:n=5", "seed": 0}
+    plain = run_episode(job)
+    graded = run_episode({**job, "refresh": {"gate": "nskip:n=1", "population": 4, "elites": 2, "iterations": 1}})
+    assert "refreshed" not in plain and "refresh" not in plain
+    assert graded["refresh"] == {"gate": "nskip:n=1", "population": 4, "elites": 2, "iterations": 1}
+    refreshed = [c == "1" for c in graded["refreshed"]]
+    replanned = [c == "1" for c in graded["replanned"]]
+    assert len(refreshed) == graded["steps"] and not any(a and b for a, b in zip(refreshed, replanned))
+    assert graded["refreshes"] == sum(refreshed) > 0 and graded["replans"] == 1  # refreshed every other step
+    assert 0 < graded["refresh_flops"] and graded["plan_flops"] < plain["plan_flops"]
+    with pytest.raises(ValueError, match="refresh must be"):
+        run_episode({**job, "refresh": "nskip:n=1"})

@@ -64,7 +64,7 @@ from tqdm.auto import tqdm
 from .. import keys as K
 from ..analysis import EXP1_COLUMNS, exp1_row, prediction_errors, skip_runs
 from ..factory import make_planner
-from ..gated import GatedPlanner
+from ..gated import GatedPlanner, Refresh
 from ..gates import GATES, gate_label, parse_gate_spec
 from ..io import NUMBER, FolderLock, read_jsonl
 from ..tasks import make_env
@@ -117,6 +117,12 @@ def run_episode(job: Mapping[str, Any]) -> dict:
             these is part of the job's key (:data:`EPISODE_KEY`).
             ``"burn_in"``: the unscored episodes a gate that learns online
             runs first (default :data:`BURN_IN`; ignored for other gates).
+            ``"refresh"``: ``{"gate": spec, **planner overrides}``, a
+            :class:`~torchrl_aui.gated.Refresh` whose planner is the
+            episode's with those overrides (e.g. ``{"gate": "nskip:n=1",
+            "population": 16, "elites": 4, "iterations": 1}``); it is not
+            part of :data:`EPISODE_KEY`, so a sweep of refresh settings keys
+            its log by it too.
 
     Returns:
         The episode's record: ``spec``, ``label``, ``seed``, ``planner``,
@@ -127,7 +133,10 @@ def run_episode(job: Mapping[str, Any]) -> dict:
         and the prediction error by plan step (``err_sum``, ``err_cnt``,
         ``err_min``), ``burn_in`` (the episodes run before; 0 for a gate
         that does not learn online); with a ``"video"``, ``video``: the files
-        written.
+        written; with a ``"refresh"``, ``refresh`` (the job's), ``refreshed``
+        (``"0"``/``"1"`` per step) and the refresh counters
+        (``refreshes``, ``refresh_flops``, ``refresh_model_rows``,
+        ``refresh_time``).
 
     Raises:
         KeyError: the job lacks ``checkpoint``, ``spec`` or ``seed``.
@@ -141,7 +150,8 @@ def run_episode(job: Mapping[str, Any]) -> dict:
     loaded = pretrained(job["checkpoint"], device)
     preset = loaded.preset.replace(**planner_cfg)
     planner = make_planner(loaded.task, loaded.model, preset)
-    policy = GatedPlanner(planner, pretrained_gate(job["spec"], job["checkpoint"], device))
+    policy = GatedPlanner(planner, pretrained_gate(job["spec"], job["checkpoint"], device),
+                          _refresh(job.get("refresh"), loaded, preset, job["checkpoint"], device))
     burn_in = check_burn_in(job.get("burn_in", BURN_IN)) if policy.gate.learns_online else 0
     if burn_in:
         _burn_in(policy, loaded, preset, (job["checkpoint"], job["spec"], json.dumps(planner_cfg, sort_keys=True),
@@ -160,9 +170,28 @@ def run_episode(job: Mapping[str, Any]) -> dict:
     head = {"spec": job["spec"], "label": gate_label(job["spec"]), "seed": job["seed"], "planner": planner_cfg,
             "burn_in": burn_in}
     record = {**head, **_episode_fields(td, policy, preset.plan_horizon, wall)}
+    if policy.refresh is not None:
+        record["refresh"] = dict(job["refresh"])
+        record["refreshed"] = "".join("1" if x else "0" for x in td[K.GATE_REFRESH].reshape(-1).tolist())
+        record.update({name: policy.counters[name] for name in REFRESH_COUNTERS})
     if capture is not None:
         record["video"] = [str(path) for path in write_clip(capture.take(), video)]
     return record
+
+
+REFRESH_COUNTERS = ("refreshes", "refresh_flops", "refresh_model_rows", "refresh_time")
+"""The counters an episode with a refresh records."""
+
+
+def _refresh(setting: Mapping[str, Any] | None, loaded, preset, checkpoint, device) -> Refresh | None:
+    """The :class:`~torchrl_aui.gated.Refresh` of a job's ``"refresh"`` setting, or ``None``."""
+    if setting is None:
+        return None
+    if not isinstance(setting, Mapping) or "gate" not in setting:
+        raise ValueError(f"a job's refresh must be {{'gate': spec, **planner overrides}}, got {setting!r}")
+    overrides = check_planner({k: v for k, v in setting.items() if k != "gate"})
+    cheap = make_planner(loaded.task, loaded.model, preset.replace(**overrides))
+    return Refresh(cheap, pretrained_gate(setting["gate"], checkpoint, device))
 
 
 _BURNED: dict[tuple, dict] = {}
