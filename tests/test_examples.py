@@ -295,3 +295,35 @@ def test_halfcheetah_report_reads_each_seeds_metrics_as_far_as_it_got(tmp_path, 
     assert (tmp_path / "report" / "learning.png").stat().st_size > 0
     with pytest.raises(SystemExit, match="train first"):
         bench.main(["--runs", str(tmp_path / "none")])
+
+
+def test_refresh_frontier_compares_graded_settings_with_nskip_at_equal_flops(checkpoint, tmp_path, monkeypatch):
+    import csv
+
+    from torchrl_aui.experiments import run_episode
+
+    bench = _load_benchmark("refresh_frontier")
+    monkeypatch.setattr(bench, "ICEM", {"planner": "icem", "population": 8, "elites": 2, "iterations": 2,
+                                        "particles": 2})
+    monkeypatch.setattr(bench, "CHEAP", {"population": 4, "elites": 2, "iterations": 1})
+    monkeypatch.setattr(bench, "SETTINGS", {"nskip0": ("nskip:n=0", None), "nskip1": ("nskip:n=1", None),
+                                            "nskip5": ("nskip:n=5", None),
+                                            "refresh every 2nd step": ("nskip:n=24", "nskip:n=1")})
+    reference = tmp_path / "reference.jsonl"
+    reference.write_text("".join(json.dumps(run_episode({"checkpoint": checkpoint, "spec": "baseline",
+                                                         "seed": s})) + "\n" for s in (0, 1)))
+    rows = bench.main(["--checkpoint", checkpoint, "--reference", str(reference), "--seeds", "0", "1",
+                       "--out", str(tmp_path / "out")])
+    by = {r["setting"]: r for r in rows}
+    assert list(by) == ["nskip0", "nskip1", "nskip5", "refresh every 2nd step"]
+    graded = by["refresh every 2nd step"]
+    assert 0 < graded["refresh_rate"] < 1 and graded["replan_rate"] < by["nskip5"]["replan_rate"]
+    assert by["nskip5"]["flops_vs_pets_cem"] < by["nskip1"]["flops_vs_pets_cem"] < by["nskip0"]["flops_vs_pets_cem"]
+    assert "diff_mean" in graded and "diff_mean" not in by["nskip1"]
+    assert len(list(csv.DictReader(open(tmp_path / "out" / "table.csv")))) == 4
+    again = bench.main(["--checkpoint", checkpoint, "--reference", str(reference), "--seeds", "0", "1",
+                        "--out", str(tmp_path / "out")])  # resumes: nothing runs again
+    assert again == rows
+    with pytest.raises(SystemExit, match="lacks PETS"):
+        bench.main(["--checkpoint", checkpoint, "--reference", str(reference), "--seeds", "7",
+                    "--out", str(tmp_path / "x")])

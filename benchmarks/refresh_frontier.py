@@ -1,0 +1,154 @@
+"""A first probe of graded replanning (issue #29): reward against planning FLOPs, iCEM + N-Skip against refreshes.
+
+    python benchmarks/refresh_frontier.py --checkpoint runs/exp1_model/h200_seed1/checkpoint_ep25.pt \\
+        --reference docs/results/budget_offline_seed1/episodes.jsonl --out runs/refresh_frontier
+
+Every setting of :data:`SETTINGS` runs one Experiment I episode per seed
+(:func:`torchrl_aui.experiments.run_episode`, env seed 10000 + seed) with
+the iCEM planner of :data:`ICEM` (the ``icem_large`` sizes); a graded
+setting adds a :class:`~torchrl_aui.gated.Refresh` with the cheap iCEM of
+:data:`CHEAP`. An episode's compute is its planning FLOPs (full plans,
+refreshes and the gate), reported as a fraction of PETS-CEM's, read from
+``--reference`` (episodes of the ``baseline`` spec on the same model and
+seeds, e.g. the 200-candidate CEM of the offline budget comparison). Each
+graded setting is compared with iCEM + N-Skip at the same FLOPs, paired by
+seed: N-Skip's reward on a seed is interpolated linearly between the two
+N-Skip settings around the graded setting's mean FLOPs (Student's t
+interval over the seeds). The log (``episodes.jsonl``) resumes; writes
+``table.csv`` and ``table.md``.
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import math
+from pathlib import Path
+
+from torchrl_aui.analysis import paired_vs_nskip
+from torchrl_aui.experiments import SweepRunner, run_episode
+from torchrl_aui.io import read_jsonl
+from torchrl_aui.viz.tables import markdown_table
+
+ICEM = {"planner": "icem", "population": 100, "elites": 10, "iterations": 3, "particles": 10}
+"""The full planner: iCEM, 100 candidates decaying by 1.25 over 3 iterations, 10 elites, 10 particles."""
+
+CHEAP = {"population": 16, "elites": 4, "iterations": 1}
+"""The refresh planner: the same iCEM with 16 candidates and one iteration (18 of the full plan's 254 evaluations)."""
+
+NSKIP = (0, 1, 2, 3, 5, 7, 9, 14, 19, 29)
+"""The iCEM + N-Skip curve (n = 0 is PETS with iCEM)."""
+
+SETTINGS = {
+    **{f"nskip{n}": ("nskip:n=%d" % n, None) for n in NSKIP},
+    "refresh every step": ("nskip:n=24", "nskip:n=0"),
+    "refresh every 2nd step": ("nskip:n=24", "nskip:n=1"),
+    "refresh every 4th step": ("nskip:n=24", "nskip:n=3"),
+    "spread 0.1 + refresh every step": ("spread:tau=0.1", "nskip:n=0"),
+    "spread 0.1 + refresh every 2nd step": ("spread:tau=0.1", "nskip:n=1"),
+}
+"""``setting: (gate spec, refresh gate spec or None)``, fixed before any episode ran. N-Skip(24) keeps a plan
+until it is used up; with a refresh every k steps a plan never gets that old, so its settings plan fully once."""
+
+
+def jobs(checkpoint: str, seeds) -> list[dict]:
+    out = []
+    for setting, (spec, refresh) in SETTINGS.items():
+        for seed in seeds:
+            job = {"setting": setting, "checkpoint": checkpoint, "spec": spec, "seed": seed, "planner": ICEM}
+            if refresh is not None:
+                job["refresh"] = {"gate": refresh, **CHEAP}
+            out.append(job)
+    return out
+
+
+def flops(record: dict) -> float:
+    """Planning FLOPs of an episode: full plans, refreshes and the gate."""
+    return record["plan_flops"] + record.get("refresh_flops", 0) + record["gate_flops"]
+
+
+def report(records: list[dict], reference: list[dict]) -> list[dict]:
+    """One row per setting: reward, FLOPs against PETS-CEM's, and graded settings against N-Skip at equal FLOPs."""
+    pets_cem = sum(flops(r) for r in reference) / len(reference)
+    pets_cem_reward = sum(r["reward"] for r in reference) / len(reference)
+    per_plan = sum(flops(r) for r in records if r["setting"] == "nskip0") / sum(
+        r["steps"] for r in records if r["setting"] == "nskip0")
+
+    def as_rate(r):  # the FLOPs of an episode in full iCEM plans per step: N-Skip's rate on one scale
+        return {**r, "replans": flops(r) / per_plan}
+
+    curve = [as_rate(r) for r in records if r["setting"].startswith("nskip")]
+    rows = []
+    for setting in SETTINGS:
+        eps = [r for r in records if r["setting"] == setting]
+        if not eps:
+            continue
+        rewards = [r["reward"] for r in eps]
+        mean = sum(rewards) / len(rewards)
+        std = math.sqrt(sum((w - mean) ** 2 for w in rewards) / len(rewards))
+        row = {"setting": setting, "seeds": len(eps), "reward_mean": mean, "reward_std": std,
+               "reward_vs_pets_cem": mean / pets_cem_reward,
+               "flops_vs_pets_cem": sum(flops(r) for r in eps) / len(eps) / pets_cem,
+               "replan_rate": sum(r["replans"] for r in eps) / sum(r["steps"] for r in eps),
+               "refresh_rate": sum(r.get("refreshes", 0) for r in eps) / sum(r["steps"] for r in eps),
+               "plan_time": sum(r["plan_time"] + r.get("refresh_time", 0.0) for r in eps) / len(eps)}
+        if not setting.startswith("nskip"):
+            cmp = paired_vs_nskip([as_rate(r) for r in eps], curve)
+            row.update({k: cmp[k] for k in ("nskip_reward_mean", "diff_mean", "diff_ci_low", "diff_ci_high")})
+            row["wins"] = f"{sum(d > 0 for d in cmp['diffs'])}/{len(cmp['diffs'])}"
+        rows.append(row)
+    return rows
+
+
+def markdown(rows: list[dict]) -> str:
+    def fmt(r):
+        diff = (f"{r['diff_mean']:+.1f} [{r['diff_ci_low']:+.1f}, {r['diff_ci_high']:+.1f}]"
+                if "diff_mean" in r and not math.isnan(r["diff_mean"]) else "")
+        return [r["setting"], r["seeds"], f"{r['reward_mean']:.1f} ± {r['reward_std']:.1f}",
+                f"{100 * r['reward_vs_pets_cem']:.1f} %", f"{100 * r['flops_vs_pets_cem']:.2f} %",
+                f"{r['replan_rate']:.3f}", f"{r['refresh_rate']:.3f}", f"{r['plan_time']:.1f}",
+                f"{r['nskip_reward_mean']:.1f}" if "nskip_reward_mean" in r else "", diff, r.get("wins", "")]
+    return markdown_table(["setting", "seeds", "reward", "of PETS-CEM", "FLOPs of PETS-CEM", "full replans",
+                           "refreshes", "plan time [s]", "iCEM + N-Skip at those FLOPs",
+                           "difference [95 % CI]", "seeds won"], [fmt(r) for r in rows])
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The command-line flags."""
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--checkpoint", required=True)
+    p.add_argument("--reference", required=True, help="episodes.jsonl holding PETS-CEM ('baseline') episodes")
+    p.add_argument("--seeds", type=int, nargs="+", default=list(range(10)), metavar="SEED")
+    p.add_argument("--out", default="runs/refresh_frontier")
+    SweepRunner.add_arguments(p)
+    return p
+
+
+def main(argv=None) -> list[dict]:
+    args = build_parser().parse_args(argv)
+    out = Path(args.out)
+    seeds = list(args.seeds)
+    reference = [r for r in read_jsonl(args.reference, what="reference episodes")
+                 if r.get("spec") == "baseline" and r["seed"] in seeds]
+    if len(reference) != len(seeds):
+        raise SystemExit(f"{args.reference} lacks PETS ('baseline') episodes of seeds "
+                         f"{sorted(set(seeds) - {r['seed'] for r in reference})}")
+    runner = SweepRunner.from_args(args)
+    records = runner.run(run_episode, jobs(args.checkpoint, seeds), out / "episodes.jsonl", key=("setting", "seed"),
+                         desc="episodes")
+    setting_of = {json.dumps({"seed": j["seed"], "setting": j["setting"]}, separators=(",", ":"), sort_keys=True):
+                  j["setting"] for j in jobs(args.checkpoint, seeds)}
+    records = [{**r, "setting": setting_of[r["job_key"]]} for r in records]
+    rows = report(records, reference)
+    with open(out / "table.csv", "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=list(dict.fromkeys(k for r in rows for k in r)))
+        writer.writeheader()
+        writer.writerows(rows)
+    table = markdown(rows)
+    (out / "table.md").write_text(table)
+    print(table, end="")
+    return rows
+
+
+if __name__ == "__main__":
+    main()
