@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import argparse
+import concurrent.futures as cf
 import json
 import os
 import signal
@@ -130,6 +131,34 @@ def test_a_killed_local_worker_has_its_job_run_again_and_every_other_job_recorde
     assert results == expected(jobs)
     assert logged(log) == Counter({job_key(job, KEY): 1 for job in jobs})
     assert called(calls)[("a", sweep_jobs.KILL_SEED)] == 1  # the killed attempt never got to record
+
+
+class _RefusesOnce:
+    """A process pool whose third submit finds it broken, as when a worker died between two submits."""
+
+    submits = 0
+    pool_class = cf.ProcessPoolExecutor
+
+    def __init__(self, *args, **kwargs):
+        self._pool = self.pool_class(*args, **kwargs)
+
+    def submit(self, *args, **kwargs):
+        type(self).submits += 1
+        if type(self).submits == 3:
+            raise cf.process.BrokenProcessPool("a child process terminated abruptly")
+        return self._pool.submit(*args, **kwargs)
+
+    def shutdown(self, *args, **kwargs):
+        self._pool.shutdown(*args, **kwargs)
+
+
+def test_a_pool_found_broken_at_submit_is_started_again_without_failing_a_job(tmp_path, monkeypatch):
+    from torchrl_aui.experiments import sweep
+
+    monkeypatch.setattr(sweep.cf, "ProcessPoolExecutor", _RefusesOnce)
+    jobs = [{"setting": "a", "seed": s} for s in range(4)]
+    records = run_sweep(example_job, jobs, tmp_path / "sweep.jsonl", workers=2)
+    assert [r["seed"] for r in records] == [0, 1, 2, 3] and _RefusesOnce.submits == 5
 
 
 def test_a_job_that_kills_its_worker_twice_fails_by_its_key_and_a_rerun_runs_only_it(tmp_path):

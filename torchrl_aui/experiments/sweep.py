@@ -272,29 +272,36 @@ def _process_pool(fn: JobFn, todo: list[tuple[int, dict]], workers: int, stop: l
     jobs are submitted again, each at most once more. A job in flight at a
     second break is reported failed: the one whose worker dies every time,
     or one that ran beside it both times; a rerun runs whichever is missing.
+    A job handed to a pool that broke before any of its jobs reported it
+    goes to the new pool without counting a break.
     """
     context = multiprocessing.get_context("spawn")
     size = min(workers, len(todo))
     pool = [cf.ProcessPoolExecutor(max_workers=size, mp_context=context)]
     broken_before: set[int] = set()
-    items: dict[cf.Future, tuple[tuple[int, dict], cf.ProcessPoolExecutor]] = {}
+    items: dict[cf.Future, tuple[tuple[int, dict], cf.ProcessPoolExecutor, bool]] = {}
 
     def submit(item):
-        future = pool[0].submit(_call, fn, item[1], imports)
-        items[future] = (item, pool[0])
+        try:
+            future, ran = pool[0].submit(_call, fn, item[1], imports), True
+        except cf.process.BrokenProcessPool as err:  # the pool broke before one of its jobs reported it
+            future, ran = cf.Future(), False
+            future.set_exception(err)
+        items[future] = (item, pool[0], ran)
         return future
 
     def wait_one(pending):
         while True:
             done, _ = cf.wait(pending, return_when=cf.FIRST_COMPLETED)
             future = next(iter(done))
-            item, owner = items.pop(future)
+            item, owner, ran = items.pop(future)
             try:
                 return future, future.result()
             except cf.process.BrokenProcessPool as err:
-                if item[0] in broken_before:
+                if ran and item[0] in broken_before:
                     return future, (False, (_POOL_BROKEN, "".join(traceback.format_exception(err))))
-                broken_before.add(item[0])
+                if ran:
+                    broken_before.add(item[0])
                 if owner is pool[0]:  # the first of its jobs to report the break: a new pool
                     owner.shutdown(wait=False, cancel_futures=True)
                     pool[0] = cf.ProcessPoolExecutor(max_workers=size, mp_context=context)
