@@ -33,8 +33,9 @@ from torchrl_aui.viz.tables import markdown_table
 ICEM = {"planner": "icem", "population": 100, "elites": 10, "iterations": 3, "particles": 10}
 """The full planner: iCEM, 100 candidates decaying by 1.25 over 3 iterations, 10 elites, 10 particles."""
 
-CHEAP = {"population": 16, "elites": 4, "iterations": 1}
-"""The refresh planner: the same iCEM with 16 candidates and one iteration (18 of the full plan's 254 evaluations)."""
+CHEAP = {"population": 16, "elites": 4, "iterations": 1, "keep_elites": 0.75}
+"""The refresh planner: the same iCEM with 16 candidates and one iteration, keeping the full plan's 3 elites
+(20 of the full plan's 254 evaluations)."""
 
 NSKIP = (0, 1, 2, 3, 5, 7, 9, 14, 19, 29)
 """The iCEM + N-Skip curve (n = 0 is PETS with iCEM)."""

@@ -438,6 +438,7 @@ def _with_refresh(kind="icem", gate=None, refresh_gate=None, population=4):
 
     planner = tiny_planner(kind=kind)
     cheap = PLANNERS[kind](planner.env, planning_horizon=H, population=population, elites=2, iterations=1)
+    assert cheap.make_tensordict_primer().primers.shape == planner.make_tensordict_primer().primers.shape
     return GatedPlanner(planner, gate if gate is not None else NSkip(3),
                         Refresh(cheap, refresh_gate if refresh_gate is not None else NSkip(0)))
 
@@ -505,5 +506,9 @@ def test_refresh_refuses_a_planner_or_gate_that_cannot_refresh():
         GatedPlanner(planner, NSkip(3), Refresh(other, NSkip(0)))
     with pytest.raises(ValueError, match="keeps per-row state or learns online"):
         GatedPlanner(planner, NSkip(3), Refresh(same, Budget(Spread(0.1), 0.2)))
+    icem = tiny_planner(kind="icem")  # 2 elites, keep 0.3: 1 kept
+    with pytest.raises(ValueError, match="as many kept elites"):
+        GatedPlanner(icem, NSkip(3), Refresh(ICEMPlanner(icem.env, planning_horizon=H, population=8, elites=8,
+                                                         iterations=1), NSkip(0)))
     with pytest.raises(TypeError, match="must be a Refresh"):
         GatedPlanner(planner, NSkip(3), (same, NSkip(0)))

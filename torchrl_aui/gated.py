@@ -173,6 +173,11 @@ class GatedPlanner(TensorDictModuleBase):
                             f"got {type(cheap).__name__}")
         if cheap.horizon != self.planner.horizon or cheap.keys != self.planner.keys:
             raise ValueError("Refresh.planner must have the gated planner's horizon and key names")
+        shapes = [{k: spec.shape for k, spec in p.make_tensordict_primer().primers.items(True, True)}
+                  for p in (cheap, self.planner)]
+        if shapes[0] != shapes[1]:
+            raise ValueError(f"Refresh.planner must carry the same plan state as the gated planner (for iCEM as "
+                             f"many kept elites, keep_elites * elites), got {shapes[0]} against {shapes[1]}")
         if getattr(cheap, "model", None) is not getattr(self.planner, "model", None):
             raise ValueError("Refresh.planner must plan over the gated planner's model (the same object)")
 
