@@ -17,6 +17,7 @@ import argparse
 import csv
 from pathlib import Path
 
+from torchrl_aui.experiments import read_metrics
 from torchrl_aui.viz.style import new_figure, save_figure
 from torchrl_aui.viz.tables import markdown_table
 
@@ -28,13 +29,9 @@ COLUMNS = ("seed", "iteration", "episode_reward", "replan_rate", "plan_flops", "
 
 
 def read_runs(runs: Path) -> dict[int, list[dict]]:
-    """``{seed: metrics rows}`` of every ``seed<k>`` run under ``runs``, numbers as floats."""
-    out = {}
-    for path in sorted(runs.glob("seed*/metrics.csv")):
-        seed = int(path.parent.name.removeprefix("seed"))
-        with open(path, newline="") as f:
-            out[seed] = [{k: float(v) for k, v in row.items() if k in COLUMNS} for row in csv.DictReader(f)]
-    return out
+    """``{seed: metrics rows}`` of every ``seed<k>`` run under ``runs`` (:func:`~torchrl_aui.experiments.read_metrics`)."""
+    return {int(path.parent.name.removeprefix("seed")): read_metrics(path)
+            for path in sorted(runs.glob("seed*/metrics.csv"))}
 
 
 def write(curves: dict[int, list[dict]], out: Path) -> str:

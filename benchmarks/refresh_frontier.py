@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import argparse
 import csv
-import json
 import math
 from pathlib import Path
 
@@ -135,11 +134,9 @@ def main(argv=None) -> list[dict]:
         raise SystemExit(f"{args.reference} lacks PETS ('baseline') episodes of seeds "
                          f"{sorted(set(seeds) - {r['seed'] for r in reference})}")
     runner = SweepRunner.from_args(args)
-    records = runner.run(run_episode, jobs(args.checkpoint, seeds), out / "episodes.jsonl", key=("setting", "seed"),
-                         desc="episodes")
-    setting_of = {json.dumps({"seed": j["seed"], "setting": j["setting"]}, separators=(",", ":"), sort_keys=True):
-                  j["setting"] for j in jobs(args.checkpoint, seeds)}
-    records = [{**r, "setting": setting_of[r["job_key"]]} for r in records]
+    todo = jobs(args.checkpoint, seeds)
+    records = runner.run(run_episode, todo, out / "episodes.jsonl", key=("setting", "seed"), desc="episodes")
+    records = [{**r, "setting": job["setting"]} for job, r in zip(todo, records)]  # the runner keeps job order
     rows = report(records, reference)
     with open(out / "table.csv", "w", newline="") as f:
         writer = csv.DictWriter(f, fieldnames=list(dict.fromkeys(k for r in rows for k in r)))

@@ -281,12 +281,14 @@ def test_halfcheetah_report_reads_each_seeds_metrics_as_far_as_it_got(tmp_path, 
         (tmp_path / f"seed{seed}").mkdir()
         with open(tmp_path / f"seed{seed}" / "metrics.csv", "w", newline="") as f:
             writer = csv.DictWriter(f, fieldnames=["iteration", "episode_reward", "replan_rate", "plan_flops",
-                                                   "plan_time", "train_time", "episode_time", "wall_time", "steps"])
+                                                   "plan_time", "train_time", "episode_time", "wall_time", "steps",
+                                                   "replans", "gate_time", "iteration_time"])
             writer.writeheader()
             for i, reward in enumerate(rewards):
                 writer.writerow({"iteration": i, "episode_reward": reward, "replan_rate": 0.5 if i else 0.0,
                                  "plan_flops": 1e9 * i, "plan_time": 10.0 * i, "train_time": 1.0,
-                                 "episode_time": 11.0, "wall_time": 3600.0 * (i + 1), "steps": 1000})
+                                 "episode_time": 11.0, "wall_time": 3600.0 * (i + 1), "steps": 1000,
+                                 "replans": 500 if i else 0, "gate_time": 0.0, "iteration_time": 12.0})
     table = bench.main(["--runs", str(tmp_path), "--out", str(tmp_path / "report")])
     assert "| 0 | 2 | 120.0 | 2 | 0.500 | 3.00 |" in table
     assert "| 1 | 0 |  |  |  | 1.00 |" in table

@@ -30,7 +30,7 @@ from ..gates.calibrate import pooled_threshold, threshold_for_rate
 from ..io import NUMBER, FolderLock, read_jsonl
 from ..tasks import make_env
 from ..viz.tables import markdown_table
-from .options import check_gate_list, check_log_planner, check_planner
+from .options import check_gate_list, check_log_planner, check_planner, check_positive_int, check_rates
 from .pretrained import pretrained, pretrained_gate
 from .sweep import KEY_FIELD, SweepRunner, job_key
 
@@ -427,28 +427,17 @@ def write_calibration(records: Sequence[Mapping], out: str | os.PathLike) -> Cal
     return CalibrationTable(records, out)
 
 
-def _positive_int(name: str, value) -> int:
-    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-        raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
-    return value
-
-
 def _calibration_jobs(checkpoint: str, gates: Sequence[str], targets: Sequence[float], episodes: int,
                       iterations: int, check_episodes: int, planner: dict, verbose: bool) -> list[dict]:
     gates = check_gate_list(gates)
-    if isinstance(targets, (str, int, float)) or not targets:
-        raise TypeError(f"targets must be a non-empty list of rates, got {targets!r}")
-    targets = list(targets)
-    for target in targets:
-        if isinstance(target, bool) or not isinstance(target, (int, float)) or not 0.0 < target <= 1.0:
-            raise ValueError(f"a target rate must be a number in (0, 1], got {target!r}")
+    targets = check_rates(targets)
     for spec in gates:
         name, params = _calibration_spec(spec)
         make_gate((name, {**params, GATES[name].threshold_name: GATES[name].initial_threshold}))
     check_planner(planner)
     sizes = {"episodes": episodes, "iterations": iterations, "check_episodes": check_episodes}
     for name, value in sizes.items():
-        _positive_int(name, value)
+        check_positive_int(name, value)
     return [{"checkpoint": checkpoint, "spec": spec, "target": float(target), **sizes, "planner": planner,
              "verbose": verbose} for spec in gates for target in targets]
 

@@ -57,7 +57,7 @@ from ..viz.tables import markdown_table
 from ..viz.versus_nskip import plot_versus_nskip
 from .calibration import _calibration_spec, calibrate_threshold
 from .exp1 import BURN_IN, EPISODE_KEY, EPISODE_SCHEMA, _check_log_burn_in, episode_jobs, run_episode
-from .options import check_log_planner, check_planner, check_seeds
+from .options import check_log_planner, check_planner, check_positive_int, check_rates, check_seeds
 from .paper import PAPER
 from .pretrained import pretrained, pretrained_gate
 from .sweep import SweepRunner, _finished, job_key
@@ -174,16 +174,6 @@ def _check_family(family: str, value) -> None:
     make_gate(with_threshold(family, GATES[name].initial_threshold if value is None else value))
 
 
-def _rates(values, what: str) -> list[float]:
-    if isinstance(values, (str, int, float)) or not values:
-        raise TypeError(f"{what} must be a non-empty list of rates, got {values!r}")
-    values = list(values)
-    for v in values:
-        if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0.0 < v <= 1.0:
-            raise ValueError(f"{what}: a rate must be a number in (0, 1], got {v!r}")
-    return [float(v) for v in values]
-
-
 def _read_initial(path) -> dict:
     """The open-loop thresholds of ``benchmarks/gate_readings.py``'s ``beta_for_rate.csv``: ``{(family, target): value}``."""
     guesses = {}
@@ -268,13 +258,9 @@ def compare_gates(checkpoint: str | os.PathLike, gates: Sequence[str] = (), *, o
         _check_family(family, grid[0] if family in grid_gates else initial)
     for spec in fixed:
         make_gate(spec)
-    targets = _rates(targets, "targets")
+    targets = check_rates(targets)
     seeds = check_seeds(seeds)
-    nskip_specs = []
-    for n in nskip:
-        if isinstance(n, bool) or not isinstance(n, int) or n < 1:
-            raise ValueError(f"nskip: an N-Skip setting must be an integer >= 1, got {n!r}")
-        nskip_specs.append(f"nskip:n={n}")
+    nskip_specs = [f"nskip:n={check_positive_int('an N-Skip setting (nskip)', n)}" for n in nskip]
     planner = check_planner(planner)
     out = Path(out)
     with FolderLock(out, "compare") as lock:

@@ -12,7 +12,8 @@ from ..io import read_jsonl
 from ..tasks.task import PLANNERS, Preset
 
 __all__ = ["PLANNER_FIELDS", "PRESET_FIELDS", "check_planner", "parse_planner", "parse_overrides",
-           "check_log_planner", "check_seeds", "check_gate_list", "check_gate_specs", "device_field"]
+           "check_log_planner", "check_seeds", "check_rates", "check_positive_int", "check_gate_list",
+           "check_gate_specs", "device_field"]
 
 PRESET_FIELDS = tuple(f.name for f in dataclasses.fields(Preset))
 """Every field of :class:`~torchrl_aui.tasks.Preset`: what training's ``--set`` (and ``overrides``) may change."""
@@ -134,6 +135,33 @@ def check_log_planner(log: str | os.PathLike, planner: Mapping[str, Any]) -> Non
     if other:
         raise ValueError(f"{log} holds records of another planner config ({', '.join(sorted(other))}) than "
                          f"{_canonical(planner)}; use another out folder")
+
+
+def check_rates(rates: Iterable[float], what: str = "targets") -> list[float]:
+    """``rates`` as a list of floats: at least one, each a replanning rate in ``(0, 1]``.
+
+    Examples:
+        >>> check_rates([0.2, 1])
+        [0.2, 1.0]
+        >>> check_rates([0.0])
+        Traceback (most recent call last):
+        ...
+        ValueError: targets: a rate must be a number in (0, 1], got 0.0
+    """
+    if isinstance(rates, (str, int, float)) or not rates:
+        raise TypeError(f"{what} must be a non-empty list of rates, got {rates!r}")
+    rates = list(rates)
+    for rate in rates:
+        if isinstance(rate, bool) or not isinstance(rate, (int, float)) or not 0.0 < rate <= 1.0:
+            raise ValueError(f"{what}: a rate must be a number in (0, 1], got {rate!r}")
+    return [float(rate) for rate in rates]
+
+
+def check_positive_int(name: str, value) -> int:
+    """``value``, or a ValueError naming ``name`` unless it is an integer >= 1."""
+    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+        raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
+    return value
 
 
 def check_seeds(seeds: Iterable[int]) -> list[int]:
