@@ -142,6 +142,36 @@ def test_a_budget_without_the_within_episode_correction_lags_a_learning_model():
     assert all(r < 0.2 for r in rates[2:]), rates
 
 
+@pytest.mark.parametrize("target", [0.1, 0.2])
+def test_budget_slack_holds_each_episode_within_the_slack_when_the_scores_jump(target):
+    """Scores 10x smaller, then 10x larger, every other episode: the controller alone misses; the slack does not."""
+    rates = {}
+    for slack in (None, 0.02):
+        inner = Phased(tau=1.0)
+        gate = Budget(inner, target, slack=slack)
+        rates[slack] = []
+        for episode in range(10):
+            inner.scale = 10.0 ** -(episode % 2)
+            rates[slack].append(rate(run_episode(gate, 100)[0]))
+    assert max(abs(r - target) for r in rates[None][1:]) > 0.05, rates[None]
+    assert max(abs(r - target) for r in rates[0.02][1:]) <= 0.02 + 1e-9, rates[0.02]
+
+
+def test_budget_slack_keeps_the_early_share_when_the_scores_are_steady():
+    inner = Phased(tau=1.0)
+    gate = Budget(inner, 0.2, slack=0.02)
+    early, late = [], []
+    for episode in range(6):
+        marks, _ = run_episode(gate, 100)
+        early.append(rate(marks, 0, 10))
+        late.append(rate(marks, 10))
+    assert sum(early[1:]) > 2 * sum(late[1:])
+    assert make_gate("spread:budget=0.2,budget_slack=0.02").slack == 0.02
+    assert gate_label("spread:budget=0.2,budget_slack=0.02") == "SPREAD@0.2,slack=0.02"
+    with pytest.raises(ValueError, match="slack must be in"):
+        Budget(Spread(tau=1.0), 0.1, slack=0.2)
+
+
 def test_budget_state_round_trips_through_state_dict():
     inner = Phased(tau=1.0, seed=3)
     gate = Budget(inner, 0.2)
@@ -225,10 +255,11 @@ def test_budget_thresholds_are_scores_at_the_reference_quantile():
 
 
 # --------------------------------------------------- training and collectors
-def test_a_budgeted_run_resumes_exactly(tmp_path):
+@pytest.mark.parametrize("spec", ["spread:budget=0.3", "spread:budget=0.3,budget_slack=0.05"])
+def test_a_budgeted_run_resumes_exactly(tmp_path, spec):
     def run(name, episodes, resume=False):
         return train("test_point1d", "cpu", out_dir=tmp_path / name, progress=False, logger=None, seed=5,
-                     episodes=episodes, gate="spread:budget=0.3", resume=resume)
+                     episodes=episodes, gate=spec, resume=resume)
 
     full = run("full", 4)
     run("part", 2)

@@ -172,6 +172,53 @@ def test_fit_normaliser_rejects_nonfinite_and_misshaped_data():
         model.fit_normaliser(torch.randn(12, model.in_dim + 1))
 
 
+def test_state_margin_clamps_predicted_means_to_the_widened_data_range():
+    model = _small(state_margin=0.25)
+    obs = torch.rand(50, model.obs_dim) * 4.0 - 2.0
+    model.fit_state_bounds(obs)
+    low, high = obs.min(0).values, obs.max(0).values
+    torch.testing.assert_close(model.state_low, low - 0.25 * (high - low))
+    torch.testing.assert_close(model.state_high, high + 0.25 * (high - low))
+    with torch.no_grad():  # outputs far outside any data range
+        model.biases[-1][..., : model.obs_dim].fill_(1e3)
+        model.biases[-1][..., : model.obs_dim // 2].fill_(-1e3)
+    free = _small()
+    free.load_state_dict({k: v for k, v in model.state_dict().items() if not k.startswith("state_")})
+    start = torch.zeros(3, 5, model.obs_dim)
+    act = torch.zeros(3, 5, model.action_dim)
+    loc, var = model.predict(start, act)
+    free_loc, free_var = free.predict(start, act)
+    assert bool((free_loc.abs() > 100).all())
+    torch.testing.assert_close(loc, torch.maximum(torch.minimum(free_loc, model.state_high), model.state_low))
+    torch.testing.assert_close(var, free_var)
+
+
+def test_state_margin_is_off_by_default_and_fitted_by_training(cartpole_transitions):
+    assert _small().state_margin is None and "state_low" not in _small().state_dict()
+    _small().fit_state_bounds(torch.randn(4, 4))  # no margin: nothing to fit, no error
+    preset = get_task("pets_cartpole").preset("cpu").replace(ensemble_size=2, hidden=8, num_layers=1,
+                                                             weight_decays=(0.0, 0.0), state_margin=0.0)
+    model = make_model("pets_cartpole", preset)
+    fit_ensemble(model, cartpole_transitions[:100], epochs=1)
+    seen = torch.cat([cartpole_transitions[:100]["observation"], cartpole_transitions[:100]["next", "observation"]])
+    torch.testing.assert_close(model.state_low, seen.min(0).values)
+    torch.testing.assert_close(model.state_high, seen.max(0).values)
+
+
+@pytest.mark.parametrize("margin", [-0.1, float("inf"), float("nan"), "0.1"])
+def test_state_margin_rejects_bad_values(margin):
+    with pytest.raises(ValueError, match="state_margin"):
+        _small(state_margin=margin)
+    with pytest.raises(ValueError, match="state_margin"):
+        get_task("pets_cartpole").preset("cpu").replace(state_margin=margin)
+
+
+def test_fit_state_bounds_rejects_nonfinite_data():
+    model = _small(state_margin=0.0)
+    with pytest.raises(ValueError, match="finite"):
+        model.fit_state_bounds(torch.tensor([[0.0, 1.0, float("nan"), 0.0]]))
+
+
 # ------------------------------------------------------------- regulariser
 def test_regularizer_value_and_gradients():
     decays = (1e-4, 2.5e-4, 5e-4)

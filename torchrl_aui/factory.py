@@ -29,6 +29,7 @@ def make_model(task: Task | str, preset: Preset | str = "cpu", *, device=None) -
         obs_postproc=task.obs_postproc,
         targ_proc=task.targ_proc,
         weight_decays=preset.weight_decays,
+        state_margin=preset.state_margin,
         device=device,
     )
 

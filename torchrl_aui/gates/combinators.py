@@ -328,9 +328,20 @@ class Budget(GateWrapper):
       every episode. ``|u| <= 8`` (:data:`MAX_LOG_STEP`), and only positive
       thresholds are corrected.
 
+    With ``slack``, the rate is also held by construction: a row keeps its
+    plan once one more replan, plus those that using up plans would force
+    in the rest of the episode, would pass ``floor((rate + slack) * T)``
+    replans (the base class's forced replans still happen), and it replans
+    once the steps left equal the replans it owes to ``ceil((rate - slack) *
+    T)``. An episode of ``T`` steps then ends within ``slack`` of the
+    target, give or take ``1 / T``, while ``(rate + slack) * plan_limit >=
+    1``. ``T`` is the reference's episode length. Where it binds this
+    overrides the threshold: the last steps of a row that spent too little
+    are all replans, whatever their scores.
+
     In the first episode the reference is the open episode itself, without
-    ``u``, and until it holds ``min_scores`` scores the gate's own verdict
-    decides. An episode runs from one reset of the batch's first row
+    ``u`` or ``slack``, and until it holds ``min_scores`` scores the gate's
+    own verdict decides. An episode runs from one reset of the batch's first row
     (``is_init``) to the next; an episode of a single call (a collector's
     probe) is dropped.
 
@@ -355,6 +366,8 @@ class Budget(GateWrapper):
             ``"spending"`` (against the reference's spending profile) or
             ``"scores"`` (the fresh-plan scores against the reference's).
         min_scores: the fewest scores a threshold is read from.
+        slack: ``None`` (default) or the largest distance, in ``[0, rate]``,
+            of a row's episode rate from ``rate`` (see above).
 
     Examples:
         >>> import torch
@@ -372,11 +385,17 @@ class Budget(GateWrapper):
     """
 
     def __init__(self, gate: ReplanGate, rate: float, *, memory: int = 1, gain: float = GAIN,
-                 trend: float = 0.5, follow: str = "spending", min_scores: int = 10):
+                 trend: float = 0.5, follow: str = "spending", min_scores: int = 10, slack: float | None = None):
         super().__init__(gate)
         rate = float(rate)
         if not 0.0 < rate <= 1.0:
             raise ValueError(f"Budget: rate is a fraction of steps in (0, 1], got {rate}")
+        if slack is not None:
+            slack = _nonnegative("slack", slack)
+            if slack > rate:
+                raise ValueError(f"Budget: slack must be in [0, rate={rate}], got {slack}")
+        self.slack = slack
+        self._limit: int | None = None
         for name, value in (("memory", memory), ("min_scores", min_scores)):
             if check_optional_count(name, value, "Budget") is None:
                 raise ValueError(f"Budget: {name} must be an integer >= 1, got None")
@@ -438,10 +457,28 @@ class Budget(GateWrapper):
                 u = (FRESH_PRIOR * self.drift + count * shift) / (FRESH_PRIOR + count)
             theta = torch.where(theta > 0, theta * u.clamp(-MAX_LOG_STEP, MAX_LOG_STEP).exp(), theta)
         theta = theta.to(score)
-        return (score < theta) if self.strict else (score <= theta), score
+        keep = (score < theta) if self.strict else (score <= theta)
+        if self.slack is not None and self._ref is not None:
+            keep = self._hold(td, keep, ref.length)
+        return keep, score
+
+    def _hold(self, td, keep: torch.Tensor, length: int) -> torch.Tensor:
+        """``keep`` with the ``slack`` bounds applied to each row's spending in its episode of ``length`` steps."""
+        steps = td.get(self._keys["episode_steps"]).reshape(keep.shape).to(keep.device)
+        spent = td.get(self._keys["episode_replans"]).reshape(keep.shape).to(keep.device)
+        limit = self._limit or length
+        most = math.floor((self.rate + self.slack) * length + 1e-9)
+        least = math.ceil((self.rate - self.slack) * length - 1e-9)
+        left = length - steps
+        then_forced = torch.div((left - limit).clamp_min(0) + limit - 1, limit, rounding_mode="floor")
+        keep = keep | (spent + 1 + then_forced > most)
+        return keep & ~(left <= least - spent)
 
     def observe(self, td: TensorDictBase, decision: GateDecision) -> None:
         self.gate.observe(td, decision)
+        plan = td.get(self._keys["plan_action"], None)
+        if plan is not None:
+            self._limit = self.plan_limit(plan.shape[-2])
         is_init = td.get(self._keys["is_init"], None)
         if is_init is None:
             raise KeyError(f"Budget needs {self._keys['is_init']!r} to tell episodes apart: append torchrl's "
@@ -494,16 +531,19 @@ class Budget(GateWrapper):
 
     def get_extra_state(self) -> dict:
         return {"drift": self.drift, "history": list(self.history), "past": list(self._past),
-                "open": self._open.packed()}
+                "open": self._open.packed(), "limit": self._limit}
 
     def set_extra_state(self, state: dict) -> None:
         self.drift = float(state["drift"])
         self.history = [dict(h) for h in state["history"]]
         self._past = [dict(e) for e in state["past"]]
         self._open, self._ref = _Episode.from_packed(state["open"]), None
+        self._limit = state.get("limit")
 
     def extra_repr(self) -> str:
-        return f"rate={self.rate}, memory={self.memory}, gain={self.gain}, trend={self.trend}, follow={self.follow!r}"
+        slack = "" if self.slack is None else f", slack={self.slack}"
+        return (f"rate={self.rate}, memory={self.memory}, gain={self.gain}, trend={self.trend}, "
+                f"follow={self.follow!r}{slack}")
 
 
 def _nonnegative(name: str, value: float) -> float:

@@ -149,7 +149,7 @@ def make_gate(spec: str | tuple[str, dict], **overrides) -> ReplanGate:
 
 
 COMBINATOR_PARAMS = ("max_age", "warmup", "budget", "budget_memory", "budget_gain", "budget_trend",
-                     "budget_follow", "budget_min_scores")
+                     "budget_follow", "budget_min_scores", "budget_slack")
 """Spec parameters every gate takes: they wrap it in a combinator (:func:`make_gate`)."""
 
 

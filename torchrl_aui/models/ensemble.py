@@ -7,6 +7,7 @@ batched matmuls, not a Python loop over members.
 from __future__ import annotations
 
 import math
+import numbers
 from typing import Callable, Sequence
 
 import torch
@@ -55,6 +56,12 @@ class ProbabilisticEnsemble(TensorDictModuleBase):
         obs_preproc, obs_postproc, targ_proc: the task's processing
             (:class:`~torchrl_aui.tasks.Task`); defaults predict deltas.
         weight_decays: one L2 coefficient per linear layer (``num_layers + 1``).
+        state_margin: when set, :meth:`predict` clamps each predicted mean
+            to the range of the states seen in training
+            (:meth:`fit_state_bounds`) widened by this fraction of that range
+            on both sides, so that a rollout cannot leave the data's range
+            and a planner cannot pick actions for the rewards of states that
+            do not exist. ``None`` (default): no clamp.
         device: where parameters live.
 
     Examples:
@@ -81,6 +88,7 @@ class ProbabilisticEnsemble(TensorDictModuleBase):
         obs_postproc: Callable | None = None,
         targ_proc: Callable | None = None,
         weight_decays: Sequence[float] | None = None,
+        state_margin: float | None = None,
         device: torch.device | str | None = None,
         in_keys: Sequence[NestedKey] = ("observation", "action"),
         out_keys: Sequence[NestedKey] = (("ensemble", "loc"), ("ensemble", "scale")),
@@ -119,6 +127,12 @@ class ProbabilisticEnsemble(TensorDictModuleBase):
         self.min_logvar = nn.Parameter(torch.full((targ_dim,), -10.0, device=device))
         self.register_buffer("input_loc", torch.zeros(self.in_dim, device=device))
         self.register_buffer("input_scale", torch.ones(self.in_dim, device=device))
+        if state_margin is not None and not (isinstance(state_margin, numbers.Real) and 0 <= state_margin < math.inf):
+            raise ValueError(f"state_margin must be None or a finite number >= 0, got {state_margin!r}")
+        self.state_margin = None if state_margin is None else float(state_margin)
+        if self.state_margin is not None:
+            self.register_buffer("state_low", torch.full((obs_dim,), -math.inf, device=device))
+            self.register_buffer("state_high", torch.full((obs_dim,), math.inf, device=device))
         self.reset_parameters()
 
     def reset_parameters(self) -> None:
@@ -166,6 +180,27 @@ class ProbabilisticEnsemble(TensorDictModuleBase):
         scale = features.std(0, unbiased=False) if features.shape[0] > 1 else torch.ones_like(self.input_loc)
         self.input_scale.copy_(torch.where(scale < 1e-12, torch.ones_like(scale), scale))
 
+    @torch.no_grad()
+    def fit_state_bounds(self, observations: torch.Tensor) -> None:
+        """Sets the clamp of :meth:`predict` from ``observations [..., O]``; does nothing without ``state_margin``.
+
+        Examples:
+            >>> import torch
+            >>> model = ProbabilisticEnsemble(1, 1, ensemble_size=1, hidden=4, num_layers=1, state_margin=0.5)
+            >>> model.fit_state_bounds(torch.tensor([[0.0], [2.0]]))
+            >>> model.state_low.tolist(), model.state_high.tolist()
+            ([-1.0], [3.0])
+        """
+        if self.state_margin is None:
+            return
+        obs = observations.reshape(-1, self.obs_dim).to(self.state_low)
+        if obs.shape[0] == 0 or not torch.isfinite(obs).all():
+            raise ValueError("fit_state_bounds needs at least one observation, all finite")
+        low, high = obs.min(0).values, obs.max(0).values
+        pad = self.state_margin * (high - low)
+        self.state_low.copy_(low - pad)
+        self.state_high.copy_(high + pad)
+
     def raw(self, features: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Mean and bounded log-variance of the target for ``features [E, N, in_dim]``."""
         if features.dim() != 3 or features.shape[0] != self.ensemble_size or features.shape[-1] != self.in_dim:
@@ -205,10 +240,14 @@ class ProbabilisticEnsemble(TensorDictModuleBase):
             action: ``[E, N, A]``.
 
         Returns:
-            ``(loc, var)`` each ``[E, N, O]``.
+            ``(loc, var)`` each ``[E, N, O]``; ``loc`` clamped to the fitted
+            state bounds when ``state_margin`` is set.
         """
         mean, logvar = self.raw(self.features(obs, action))
-        return self.obs_postproc(obs, mean), logvar.exp()
+        loc = self.obs_postproc(obs, mean)
+        if self.state_margin is not None:
+            loc = torch.maximum(torch.minimum(loc, self.state_high), self.state_low)
+        return loc, logvar.exp()
 
     def regularizer(self) -> torch.Tensor:
         """PETS regulariser: per-layer L2 decay plus ``0.01 (sum max_logvar - sum min_logvar)``."""

@@ -126,13 +126,14 @@ def fit_ensemble(
     holdout_ratio: float = 0.0,
     generator=None,
 ) -> dict[str, float]:
-    """Plain training loop (no collector): fits the normaliser, then ``epochs`` bootstrap epochs.
+    """Plain training loop (no collector): fits the normaliser and state bounds, then ``epochs`` bootstrap epochs.
 
     The online trainer runs the same steps through TorchRL's ``Trainer``; this
     function is for offline use and tests. Returns train/holdout NLL and MSE.
     """
     train, hold = split_holdout(data, holdout_ratio, generator=generator)
     model.fit_normaliser(model.features(train["observation"], train["action"]))
+    model.fit_state_bounds(torch.cat([train["observation"], train["next", "observation"]]))
     loss_fn = EnsembleNLLLoss(model)
     opt = optimizer or torch.optim.Adam(model.parameters(), lr=lr)
     batches = BootstrapBatches(train.shape[0], model.ensemble_size, batch_size, generator=generator)

@@ -96,7 +96,8 @@ register_task(
         action_low=-1.0,
         action_high=1.0,
         description="gymnasium HalfCheetah-v5, obs [x_velocity, qpos[1:], qvel], 1000 steps, dt 0.05",
-        presets={"cpu": _hc.CPU_PRESET, "paper": _hc.PAPER_PRESET, "icem_cpu": _hc.ICEM_CPU_PRESET},
+        presets={"cpu": _hc.CPU_PRESET, "paper": _hc.PAPER_PRESET, "icem_cpu": _hc.ICEM_CPU_PRESET,
+                 "icem_clamp": _hc.ICEM_CLAMP_PRESET},
     )
 )
 
@@ -373,6 +374,7 @@ register_task(
         action_low=-1.0,
         action_high=1.0,
         description="dm_control cheetah-run, obs [qpos[1:], qvel], 1000 steps, dt 0.01",
-        presets={"cpu": _hc.CPU_PRESET, "paper": _hc.PAPER_PRESET, "icem_cpu": _hc.ICEM_CPU_PRESET},
+        presets={"cpu": _hc.CPU_PRESET, "paper": _hc.PAPER_PRESET, "icem_cpu": _hc.ICEM_CPU_PRESET,
+                 "icem_clamp": _hc.ICEM_CLAMP_PRESET},
     )
 )

@@ -94,6 +94,11 @@ ICEM_CPU_PRESET = Preset(
     weight_decays=DECAYS_3X200, online_episodes=100, planner="icem",
 )
 
+# icem_cpu with the model's predicted means clamped to the range of the training states (state_margin 0): with
+# icem_cpu the planner came to pick actions for the rewards of diverging rollouts, and the training curve fell
+# after episode 24 (docs/results/halfcheetah.md, "Why the curve fell").
+ICEM_CLAMP_PRESET = ICEM_CPU_PRESET.replace(state_margin=0.0)
+
 HALFCHEETAH = register_task(
     Task(
         name="pets_halfcheetah",
@@ -107,6 +112,7 @@ HALFCHEETAH = register_task(
         action_low=-1.0,
         action_high=1.0,
         description="PETS HalfCheetah: run forward, 1000 steps, dt 0.05",
-        presets={"cpu": CPU_PRESET, "paper": PAPER_PRESET, "icem_cpu": ICEM_CPU_PRESET},
+        presets={"cpu": CPU_PRESET, "paper": PAPER_PRESET, "icem_cpu": ICEM_CPU_PRESET,
+                 "icem_clamp": ICEM_CLAMP_PRESET},
     )
 )

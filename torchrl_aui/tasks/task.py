@@ -73,6 +73,10 @@ class Preset:
     within the batch, so its row then holds several short episodes.
     ``plan_horizon`` is the planner's look-ahead ``H``.
 
+    ``state_margin`` (``None``: off) makes the model clamp its predicted
+    means to the training states' range widened by that fraction of it
+    (:class:`~torchrl_aui.models.ProbabilisticEnsemble`).
+
     ``planner`` picks the planner that :func:`~torchrl_aui.factory.make_planner`
     builds: ``"cem"`` (:class:`~torchrl_aui.planners.CEMPlanner`) or
     ``"icem"`` (:class:`~torchrl_aui.planners.ICEMPlanner`, which also reads
@@ -103,6 +107,7 @@ class Preset:
     keep_elites: float = 0.3
     noise_beta: float = 2.0
     execute_best: bool = False
+    state_margin: float | None = None
 
     def __post_init__(self):
         for name, least in _INTEGER_FIELDS.items():
@@ -120,6 +125,10 @@ class Preset:
                 rule = "a finite number > 0" if name == "lr" else f"in [{low:g}, {high:g})"
                 raise ValueError(f"Preset: {name} must be {rule}, got {value!r}")
         self._check_planner_fields()
+        margin = self.state_margin
+        if margin is not None and (isinstance(margin, bool) or not isinstance(margin, numbers.Real)
+                                   or not 0 <= margin < math.inf):
+            raise ValueError(f"Preset: state_margin must be None or a finite number >= 0, got {margin!r}")
         if len(self.weight_decays) != self.num_layers + 1:
             raise ValueError(
                 f"weight_decays needs num_layers + 1 = {self.num_layers + 1} values "

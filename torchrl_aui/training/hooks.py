@@ -212,6 +212,7 @@ class ModelFit(RunHook):
         self.train_data, self.holdout = split_holdout(data, self.preset.holdout_ratio)
         m = self.model
         m.fit_normaliser(m.features(self.train_data["observation"], self.train_data["action"]))
+        m.fit_state_bounds(torch.cat([self.train_data["observation"], self.train_data["next", "observation"]]))
         self.batches = BootstrapBatches(self.train_data.shape[0], m.ensemble_size, self.preset.batch_size)
 
     def pre_epoch(self, batch):
