@@ -118,6 +118,17 @@ def test_train_runs_every_gate_and_seed(tmp_path, capsys):
     assert ckpt["run"]["gate"].startswith("Budget(Spread(tau=0.1") and len(ckpt["gate"]["_extra_state"]["history"]) == 1
 
 
+def test_train_takes_a_refresh(tmp_path):
+    main(["train", "--task", "test_point1d", "--episodes", "1", "--seeds", "0", "--logger", "none", "--gates",
+          "nskip:n=2", "--refresh", "nskip:n=1", "population=5", "iterations=1", "--out", str(tmp_path)])
+    ckpt = torch.load(tmp_path / "seed0" / "checkpoint.pt", weights_only=False)
+    assert ckpt["run"]["refresh"] == {"gate": "NSkip(n=1)", "population": 5, "iterations": 1}
+    assert "refresh_flops" in (tmp_path / "seed0" / "metrics.csv").read_text().splitlines()[0]
+    with pytest.raises(SystemExit):
+        main(["train", "--task", "test_point1d", "--episodes", "1", "--logger", "none", "--refresh", "nskip:n=1",
+              "hidden=5", "--out", str(tmp_path / "bad")])
+
+
 def test_the_example_trainer_is_the_train_command(tmp_path):
     from conftest import load_script
 

@@ -526,3 +526,15 @@ def test_imagine_noise_groups_share_the_noise():
     assert not torch.equal(apart.obs_loc[:2], apart.obs_loc[2:])
     with pytest.raises(ValueError, match="must divide"):
         imagine(model, _reward, obs, actions, 4, noise_groups=3)
+
+
+def test_state_clamp_benchmark_pairs_clamped_and_free_episodes(checkpoint, tmp_path):
+    from conftest import load_script
+
+    bench = load_script("benchmarks", "state_clamp")
+    out = tmp_path / "clamp.csv"
+    rows = bench.main(["--checkpoint", checkpoint, "--margins", "none", "0", "--seeds", "3", "4", "--steps", "6",
+                       "--out", str(out)])
+    assert [(r["margin"], r["seed"]) for r in rows] == [("none", 3), ("none", 4), (0.0, 3), (0.0, 4)]
+    assert all(r["steps"] == 6 and math.isfinite(r["reward"]) and 0.0 <= r["outside"] <= 1.0 for r in rows)
+    assert out.read_text().splitlines()[0] == ",".join(bench.FIELDS)

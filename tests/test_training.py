@@ -125,3 +125,33 @@ def test_keep_checkpoints_keeps_the_model_of_each_stage(tmp_path):
                                                                         ("short", "checkpoint.pt")))
     assert kept["iteration"] == short["iteration"] == 1
     assert all(torch.equal(kept["model"][k], short["model"][k]) for k in short["model"])
+
+
+def test_graded_replanning_in_training_is_counted_in_metrics_and_decisions(tmp_path):
+    import json
+
+    refresh = {"gate": "nskip:n=0", "population": 6, "iterations": 1}
+    res = run(tmp_path, "refresh", seed=3, episodes=2, gate="nskip:n=3", refresh=refresh)
+    for row in res.rows[1:]:
+        assert row["refreshes"] == row["steps"] - row["replans"] > 0  # every kept step is refreshed
+        assert row["refresh_flops"] > 0 and row["refresh_model_rows"] > 0 and row["refresh_time"] > 0
+        assert row["refresh_flops"] < row["plan_flops"] * row["refreshes"] / row["replans"]  # cheaper per call
+        marks = list(zip(row["replanned"], row["refreshed"]))
+        assert ("1", "1") not in marks and marks.count(("0", "1")) == row["refreshes"]
+    decisions = [json.loads(line) for line in (res.out_dir / "decisions.jsonl").read_text().splitlines()]
+    assert decisions[-1]["refreshed"] == res.rows[-1]["refreshed"]
+    header = (res.out_dir / "metrics.csv").read_text().splitlines()[0].split(",")
+    assert header[-4:] == ["refreshes", "refresh_model_rows", "refresh_flops", "refresh_time"]
+    ckpt = load_checkpoint(res.out_dir / "checkpoint.pt")
+    assert ckpt["run"]["refresh"] == {"gate": "NSkip(n=0)", "population": 6, "iterations": 1}
+    with pytest.raises(CheckpointError, match="refresh"):
+        run(tmp_path, "refresh", seed=3, episodes=3, gate="nskip:n=3", resume=True)
+    plain = run(tmp_path, "plain", seed=3, episodes=1, gate="nskip:n=3")
+    assert plain.rows[-1]["refreshes"] == 0 and "refreshed" not in plain.rows[-1]
+
+
+@pytest.mark.parametrize("refresh, match", [({"population": 4}, "gate"),
+                                            ({"gate": "nskip:n=0", "hidden": 4}, "not planner fields")])
+def test_bad_refresh_settings(tmp_path, refresh, match):
+    with pytest.raises(ValueError, match=match):
+        run(tmp_path, "bad", episodes=1, refresh=refresh)

@@ -80,8 +80,19 @@ def train_arguments(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
     p.add_argument("--keep-checkpoints", type=int, nargs="+", default=[], metavar="N",
                    help="also keep the checkpoint after planner episode N as <run dir>/checkpoint_ep<N>.pt "
                    "(models of several training stages from one run)")
+    p.add_argument("--refresh", nargs="+", default=None, metavar="SPEC [KEY=VALUE]",
+                   help="graded replanning: kept steps that gate SPEC would replan are re-optimised by the preset's "
+                   "planner with the planner fields KEY=VALUE replaced, e.g. --refresh nskip:n=0 population=16 "
+                   "elites=4 iterations=1 keep_elites=0.75 (default: no refresh)")
     _imports(p)
     return p
+
+
+def _refresh_setting(items: list[str] | None) -> dict | None:
+    """``--refresh SPEC KEY=VALUE...`` as train's ``refresh`` setting."""
+    if not items:
+        return None
+    return {"gate": items[0], **parse_overrides(items[1:], PLANNER_FIELDS, what="--refresh")}
 
 
 def exp1_arguments(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
@@ -189,13 +200,14 @@ def _train(args) -> None:
 
     get_task(args.task)
     overrides = parse_overrides(args.sets, PRESET_FIELDS)
+    refresh = _refresh_setting(args.refresh)
     root = Path(args.out or f"runs/{args.task}")
     for spec in args.gates:
         for seed in args.seeds:
             run_dir = root / (gate_label(spec) if len(args.gates) > 1 else "") / f"seed{seed}"
             result = train(args.task, args.preset, episodes=args.episodes, seed=seed, out_dir=run_dir,
                            resume=args.resume, logger=args.logger, device=args.device, gate=spec, video=args.video,
-                           keep_checkpoints=args.keep_checkpoints, **overrides)
+                           keep_checkpoints=args.keep_checkpoints, refresh=refresh, **overrides)
             plot_rewards({f"seed {seed}": result.rows}, result.out_dir / "reward.png",
                          title=f"{spec} on {args.task} ({args.preset} preset)")
             best = max(result.rewards[1:], default=float("nan"))

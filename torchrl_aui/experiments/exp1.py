@@ -71,6 +71,7 @@ from ..tasks import make_env
 from ..viz.style import new_figure, save_figure
 from ..viz.tables import markdown_table
 from ..viz.video import FrameCapture, video_name, video_paths, write_clip
+from ..training.hooks import REFRESH_COUNTERS
 from .options import check_gate_specs, check_log_planner, check_planner, check_seeds, device_field
 from .paper import PAPER, PAPER_COLUMNS, SWEEPS
 from .pretrained import pretrained, pretrained_gate
@@ -179,8 +180,6 @@ def run_episode(job: Mapping[str, Any]) -> dict:
     return record
 
 
-REFRESH_COUNTERS = ("refreshes", "refresh_flops", "refresh_model_rows", "refresh_time")
-"""The counters an episode with a refresh records."""
 
 
 def _refresh(setting: Mapping[str, Any] | None, loaded, preset, checkpoint, device) -> Refresh | None:

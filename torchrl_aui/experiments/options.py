@@ -9,7 +9,7 @@ from typing import Any, Iterable, Mapping, Sequence
 from ..gates import gate_label, make_gate
 from ..gates.registry import parse_value
 from ..io import read_jsonl
-from ..tasks.task import PLANNERS, Preset
+from ..tasks.task import PLANNER_FIELDS, PLANNERS, Preset
 
 __all__ = ["PLANNER_FIELDS", "PRESET_FIELDS", "check_planner", "parse_planner", "parse_overrides",
            "check_log_planner", "check_seeds", "check_rates", "check_positive_int", "check_gate_list",
@@ -18,10 +18,6 @@ __all__ = ["PLANNER_FIELDS", "PRESET_FIELDS", "check_planner", "parse_planner", 
 PRESET_FIELDS = tuple(f.name for f in dataclasses.fields(Preset))
 """Every field of :class:`~torchrl_aui.tasks.Preset`: what training's ``--set`` (and ``overrides``) may change."""
 
-PLANNER_FIELDS = ("plan_horizon", "population", "elites", "iterations", "alpha", "particles", "planner", "decay",
-                  "keep_elites", "noise_beta", "execute_best")
-"""The preset fields that ``planner`` overrides may change: the sizes, and the planner (``planner=icem``) with
-iCEM's options (see :class:`~torchrl_aui.tasks.Preset`)."""
 
 
 def _value(text: str):

@@ -24,6 +24,7 @@ __all__ = [
     "PETS_DECAYS_4X200",
     "DECAYS_3X200",
     "PLANNERS",
+    "PLANNER_FIELDS",
     "Preset",
     "Task",
     "register_task",
@@ -44,6 +45,11 @@ DECAYS_3X200 = (2.5e-5, 5e-5, 7.5e-5, 1e-4)  # the 4x200 decays for a 3x200 cpu-
 
 PLANNERS = ("cem", "icem")
 """The values of :attr:`Preset.planner`."""
+
+PLANNER_FIELDS = ("plan_horizon", "population", "elites", "iterations", "alpha", "particles", "planner", "decay",
+                  "keep_elites", "noise_beta", "execute_best")
+"""The preset fields that ``planner`` overrides may change: the sizes, and the planner (``planner=icem``) with
+iCEM's options (see :class:`~torchrl_aui.tasks.Preset`)."""
 
 _INTEGER_FIELDS = {"task_horizon": 1, "plan_horizon": 1, "population": 1, "elites": 1, "iterations": 1,
                    "particles": 1, "ensemble_size": 1, "hidden": 1, "num_layers": 1, "epochs": 0,

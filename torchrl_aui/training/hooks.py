@@ -53,7 +53,7 @@ from torchrl.data import ReplayBuffer
 from torchrl.trainers import Trainer, TrainerHookBase
 
 from ..analysis import prediction_errors
-from ..keys import GATE_REPLAN
+from ..keys import GATE_REFRESH, GATE_REPLAN
 from ..gates import ReplanGate
 from ..models.train import BootstrapBatches, evaluate, split_holdout
 from ..tasks.task import Preset
@@ -72,7 +72,7 @@ METRICS = (
     "plan_time", "gate_time", "env_time", "other_time", "train_time", "log_time", "episode_time",
     "iteration_time", "wall_time", "train_nll", "holdout_nll", "train_mse", "holdout_mse",
     "plan_calls", "plan_model_rows", "gate_model_rows", "nonfinite", "nonfinite_particles",
-    "plan_flops", "gate_flops",
+    "plan_flops", "gate_flops", "refreshes", "refresh_model_rows", "refresh_flops", "refresh_time",
 )
 """Columns of ``metrics.csv``: one row per collected episode (iteration 0 is the random one).
 
@@ -90,10 +90,16 @@ too. ``plan_model_rows``/``gate_model_rows`` count the ensemble rows the
 episode's planning and gate re-projections ran, ``plan_flops``/``gate_flops``
 their FLOPs (rows times
 :attr:`~torchrl_aui.models.ProbabilisticEnsemble.flops_per_row`): unlike the
-times, they compare across machines."""
+times, they compare across machines. With graded replanning
+(:class:`~torchrl_aui.gated.Refresh`), ``refreshes`` counts the refreshed
+steps and ``refresh_model_rows``/``refresh_flops``/``refresh_time`` their
+planning, apart from ``plan_*`` (0 without a refresh)."""
+
+REFRESH_COUNTERS = ("refreshes", "refresh_model_rows", "refresh_flops", "refresh_time")
+"""The counters of graded replanning (:class:`~torchrl_aui.gated.Refresh`), 0 when it is off."""
 
 COUNTERS = ("plan_time", "gate_time", "env_time", "plan_calls", "plan_model_rows", "gate_model_rows",
-            "replans", "nonfinite", "nonfinite_particles", "plan_flops", "gate_flops")
+            "replans", "nonfinite", "nonfinite_particles", "plan_flops", "gate_flops", *REFRESH_COUNTERS)
 """The running totals :class:`EpisodeMetrics` reads from its ``counters`` callable; a row holds their increase."""
 
 
@@ -293,7 +299,8 @@ class EpisodeMetrics(RunHook):
     Args:
         ctx: the run context; rows go to ``ctx.rows``, the fit's losses come from ``ctx.fit_metrics``.
         counters: returns the running totals named in :data:`COUNTERS` (the
-            policy's, the planner's and the env's step timer).
+            policy's, the planner's and the env's step timer); those of
+            :data:`REFRESH_COUNTERS` may be left out (0).
         out_dir: where ``metrics.csv`` goes; ``None``: no CSV.
         logger: a TorchRL logger; ``None``: the trainer's, taken in :meth:`register`.
     """
@@ -318,7 +325,7 @@ class EpisodeMetrics(RunHook):
         now = time.perf_counter()
         self._t0 = now - (self.ctx.rows[-1]["wall_time"] if self.ctx.rows else 0.0)
         self._mark = now
-        self._last = dict(self.counters())
+        self._last = self._totals()
 
     def end_episode(self, batch: TensorDictBase) -> TensorDictBase:
         now = time.perf_counter()
@@ -329,11 +336,14 @@ class EpisodeMetrics(RunHook):
         self._pred_error = float("nan") if errors is None else float(errors[0].mean())
         replanned = batch.get(GATE_REPLAN, None)
         self._replanned = "" if replanned is None else "".join("1" if x else "0" for x in replanned.reshape(-1).tolist())
+        refreshed = batch.get(GATE_REFRESH, None)
+        self._refreshed = None if refreshed is None else "".join("1" if x else "0"
+                                                                 for x in refreshed.reshape(-1).tolist())
         return batch
 
     def record(self) -> None:
         self._t_log = time.perf_counter()
-        c = dict(self.counters())
+        c = self._totals()
         d = {k: c[k] - self._last[k] for k in COUNTERS}
         self._last = c
         row = {
@@ -343,9 +353,11 @@ class EpisodeMetrics(RunHook):
             "other_time": self._episode_time - d["plan_time"] - d["gate_time"] - d["env_time"],
             "train_time": self._t_log - self._batch_start, "episode_time": self._episode_time,
             **{k: d[k] for k in ("plan_calls", "plan_model_rows", "gate_model_rows", "nonfinite",
-                                 "nonfinite_particles", "plan_flops", "gate_flops")},
+                                 "nonfinite_particles", "plan_flops", "gate_flops", *REFRESH_COUNTERS)},
             **self.ctx.fit_metrics, "replanned": self._replanned,
         }
+        if self._refreshed is not None:
+            row["refreshed"] = self._refreshed
         self.ctx.rows.append(row)
         self._finish(row)
         if self.logger is not None:
@@ -364,6 +376,9 @@ class EpisodeMetrics(RunHook):
             pbar.set_postfix_str(f"it {row['iteration']} reward {row['episode_reward']:.1f} "
                                  f"replan {row['replan_rate']:.0%} plan {row['plan_time']:.1f}s")
         self._mark = time.perf_counter()
+
+    def _totals(self) -> dict:
+        return {**dict.fromkeys(REFRESH_COUNTERS, 0), **self.counters()}
 
     def _finish(self, row: dict) -> None:
         """Sets the row's times up to now and NaN for the columns it lacks.
@@ -563,6 +578,7 @@ def _write_csv(path: Path, rows: list[dict]) -> None:
 def _write_decisions(path: Path, rows: list[dict]) -> None:
     """``decisions.jsonl``: per iteration, which steps replanned (``"0"``/``"1"`` per step; empty for the random one)."""
     tmp = path.with_suffix(".jsonl.tmp")
-    tmp.write_text("".join(json.dumps({"iteration": r["iteration"], "replanned": r.get("replanned", "")}) + "\n"
+    tmp.write_text("".join(json.dumps({"iteration": r["iteration"], "replanned": r.get("replanned", ""),
+                                       **({"refreshed": r["refreshed"]} if "refreshed" in r else {})}) + "\n"
                            for r in rows))
     tmp.replace(path)

@@ -14,7 +14,7 @@ import json
 from dataclasses import dataclass
 from functools import partial
 from pathlib import Path
-from typing import Sequence
+from typing import Any, Mapping, Sequence
 
 import torch
 from tensordict.nn import TensorDictModuleBase
@@ -24,18 +24,18 @@ from torchrl.trainers import Trainer, TrainerHookBase
 from torchrl.trainers.trainers import DefaultOptimizationStepper
 
 from ..factory import make_model, make_planner
-from ..gated import GatedPlanner
+from ..gated import GatedPlanner, Refresh
 from ..gates import ReplanGate, make_gate
 from ..gates.registry import describe_gate
 from ..io import FolderLock, provenance
 from ..models.train import EnsembleNLLLoss
 from ..planners.cem import CEMPlanner
-from ..tasks.task import Preset, Task, check_task_horizon, get_task, make_env
+from ..tasks.task import PLANNER_FIELDS, Preset, Task, check_task_horizon, get_task, make_env
 from .accounting import StepTimer
 from .checkpoint import CheckpointError, load_checkpoint, td_from_plain
 from .hooks import (
-    METRICS, Checkpointing, EpisodeMetrics, EpisodeSeeding, EpisodeVideo, GateRefresh, ModelFit, RunContext,
-    StoreTransitions,
+    METRICS, REFRESH_COUNTERS, Checkpointing, EpisodeMetrics, EpisodeSeeding, EpisodeVideo, GateRefresh, ModelFit,
+    RunContext, StoreTransitions,
 )
 
 __all__ = ["train", "load_pretrained", "RunResult", "METRICS"]
@@ -72,6 +72,7 @@ def train(
     hooks: Sequence[TrainerHookBase] = (),
     video: int | Sequence[int] | None = None,
     keep_checkpoints: Sequence[int] = (),
+    refresh: Mapping[str, Any] | None = None,
     **preset_overrides,
 ) -> RunResult:
     """Trains PETS (or a gated planner) from scratch, one episode per iteration.
@@ -136,6 +137,14 @@ def train(
             ``out_dir/checkpoint_ep<N>.pt`` (the model after ``N`` planner
             episodes, e.g. Experiment I's models of several stages from one
             run); not part of what identifies the run.
+        refresh: ``None`` (default) or ``{"gate": spec, **planner fields}``:
+            graded replanning (:class:`~torchrl_aui.gated.Refresh`). Kept
+            rows that the spec's gate would replan are re-optimised by the
+            preset's planner with those fields replaced (e.g.
+            ``{"gate": "nskip:n=0", "population": 16, "elites": 4,
+            "iterations": 1, "keep_elites": 0.75}``); ``metrics.csv`` counts
+            them in ``refreshes``, ``refresh_flops``, ``refresh_model_rows``
+            and ``refresh_time``. Part of what identifies the run.
         preset_overrides: fields of the preset to replace (``population=50``...).
 
     Returns:
@@ -155,18 +164,21 @@ def train(
     out_dir = Path(out_dir if out_dir is not None else f"runs/{task.name}/seed{seed}")
     with FolderLock(out_dir, "train") as lock:
         return _train(task, preset, episodes, seed, out_dir, resume, gate, refit_window, logger, device, progress,
-                      hooks, video, preset_overrides, lock, tuple(keep_checkpoints))
+                      hooks, video, preset_overrides, lock, tuple(keep_checkpoints), refresh)
 
 
 def _train(task: Task, preset: Preset, episodes: int, seed: int, out_dir: Path, resume: bool, gate, refit_window: int,
            logger, device, progress: bool, hooks, video, preset_overrides: dict, lock: FolderLock,
-           keep_checkpoints: tuple[int, ...] = ()) -> RunResult:
+           keep_checkpoints: tuple[int, ...] = (), refresh: Mapping[str, Any] | None = None) -> RunResult:
     """:func:`train` once it holds ``out_dir``."""
     torch.manual_seed(seed)
     model = make_model(task, preset, device=device)
     planner = make_planner(task, model, preset)
-    policy = GatedPlanner(planner, make_gate(gate) if isinstance(gate, str) else gate)
+    policy = GatedPlanner(planner, make_gate(gate) if isinstance(gate, str) else gate,
+                          refresh=_make_refresh(task, model, preset, refresh))
     run = _run_fields(task, preset, seed, policy.gate, device, refit_window)
+    if policy.refresh is not None:
+        run["refresh"] = {**refresh, "gate": describe_gate(policy.refresh.gate)}
     optimizer = torch.optim.Adam(model.parameters(), lr=preset.lr)
     buffer = ReplayBuffer(storage=LazyTensorStorage(preset.task_horizon * (episodes + 1)), batch_size=preset.batch_size)
     ctx, timer = RunContext(seed), StepTimer()
@@ -197,6 +209,20 @@ def _train(task: Task, preset: Preset, episodes: int, seed: int, out_dir: Path, 
     finally:
         trainer.collector.shutdown()
     return RunResult(ctx.rows, model, planner, policy, out_dir)
+
+
+def _make_refresh(task: Task, model, preset: Preset, setting: Mapping[str, Any] | None) -> Refresh | None:
+    """The :class:`~torchrl_aui.gated.Refresh` of :func:`train`'s ``refresh`` setting, or ``None``."""
+    if setting is None:
+        return None
+    if not isinstance(setting, Mapping) or "gate" not in setting:
+        raise ValueError(f"refresh must be {{'gate': spec, **planner fields}}, got {setting!r}")
+    fields = {k: v for k, v in setting.items() if k != "gate"}
+    unknown = sorted(set(fields) - set(PLANNER_FIELDS))
+    if unknown:
+        raise ValueError(f"refresh: {unknown} are not planner fields; accepted: {', '.join(PLANNER_FIELDS)}")
+    gate = setting["gate"]
+    return Refresh(make_planner(task, model, preset.replace(**fields)), make_gate(gate) if isinstance(gate, str) else gate)
 
 
 def _resolve(task: Task | str, preset: Preset | str, episodes: int | None, overrides: dict):
@@ -308,7 +334,8 @@ def _episode_counters(policy: GatedPlanner, planner: CEMPlanner, timer: StepTime
             "plan_model_rows": c["plan_model_rows"], "gate_model_rows": c["gate_model_rows"],
             "replans": c["replans"], "nonfinite": planner.counters["nonfinite"],
             "nonfinite_particles": planner.counters["nonfinite_particles"], "env_time": timer.seconds,
-            "plan_flops": c["plan_flops"], "gate_flops": c["gate_flops"]}
+            "plan_flops": c["plan_flops"], "gate_flops": c["gate_flops"],
+            **{k: c.get(k, 0) for k in REFRESH_COUNTERS}}
 
 
 def _make_logger(kind: str | None, out_dir: Path, name: str):
