@@ -139,3 +139,29 @@ def test_paired_episodes_pairs_by_seed_and_episode_with_a_t_interval():
         paired_episodes(method, base, first=0)
     with pytest.raises(MissingRunsError, match="no episode pairs from episode 4 on"):
         paired_episodes(method, base, first=4)
+
+
+def test_budget_decompose_splits_a_gap_into_model_and_decisions(tmp_path):
+    import json
+
+    from conftest import load_script
+
+    bench = load_script("benchmarks", "budget_decompose")
+    # the gate's model is 10 worse under every controller; the gate's decisions 3 worse on every model
+    reward = {("NSKIP4", "NSKIP4"): 100.0, ("NSKIP4", "SPREAD@0.2"): 97.0,
+              ("SPREAD", "NSKIP4"): 90.0, ("SPREAD", "SPREAD@0.2"): 87.0}
+    for k in (0, 1):
+        for model in ("NSKIP4", "SPREAD"):
+            folder = tmp_path / f"{model}_seed{k}"
+            folder.mkdir()
+            lines = [json.dumps({"label": c, "seed": s, "reward": reward[model, c] + k + 0.5 * s,
+                                 "replans": 40, "steps": 200})
+                     for c in ("NSKIP4", "SPREAD@0.2") for s in (0, 1, 2)]
+            (folder / "episodes.jsonl").write_text("\n".join(lines) + "\n")
+    means, diffs = bench.main(["--runs", str(tmp_path), "--out", str(tmp_path / "out")])
+    assert [row["model"] for row in means] == ["NSKIP4", "SPREAD"] and means[0]["NSKIP4"] == "101.0 (0.200)"
+    by = {(d["effect"], d["under"]): d for d in diffs}
+    assert by["model", "NSKIP4"]["diff"] == pytest.approx(-10.0) and by["model", "NSKIP4"]["pairs"] == 6
+    assert by["decisions", "SPREAD model"]["diff"] == pytest.approx(-3.0)
+    assert by["decisions", "NSKIP4 model"]["ci_low"] == pytest.approx(-3.0)  # no spread: a zero-width interval
+    assert (tmp_path / "out" / "table.md").read_text().startswith("Mean reward")
