@@ -144,6 +144,7 @@ def test_graded_replanning_in_training_is_counted_in_metrics_and_decisions(tmp_p
     assert header[-4:] == ["refreshes", "refresh_model_rows", "refresh_flops", "refresh_time"]
     ckpt = load_checkpoint(res.out_dir / "checkpoint.pt")
     assert ckpt["run"]["refresh"] == {"gate": "NSkip(n=0)", "population": 6, "iterations": 1}
+    assert json.loads((res.out_dir / "config.json").read_text())["refresh"] == ckpt["run"]["refresh"]
     with pytest.raises(CheckpointError, match="refresh"):
         run(tmp_path, "refresh", seed=3, episodes=3, gate="nskip:n=3", resume=True)
     plain = run(tmp_path, "plain", seed=3, episodes=1, gate="nskip:n=3")

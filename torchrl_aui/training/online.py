@@ -202,8 +202,8 @@ def _train(task: Task, preset: Preset, episodes: int, seed: int, out_dir: Path, 
         hook.register(trainer, name)
     (out_dir / "config.json").write_text(json.dumps(
         {"task": task.name, "preset": record["preset"], "seed": seed, "episodes": episodes,
-         "gate": run["gate"], "device": run["device"], "overrides": record["overrides"],
-         "provenance": provenance()}, indent=2))
+         "gate": run["gate"], **({"refresh": run["refresh"]} if "refresh" in run else {}), "device": run["device"],
+         "overrides": record["overrides"], "provenance": provenance()}, indent=2))
     try:
         trainer.train()
     finally:
