@@ -204,20 +204,26 @@ def test_halfcheetah_velocity_observation():
     np.testing.assert_array_equal(obs[1:9], env.data.qpos[1:])
 
 
-def test_halfcheetah_recipe_trains_with_its_collection_budget_and_resumes(tmp_path):
-    """The CPU recipe of docs/results/halfcheetah.md (``icem_cpu`` preset, a 50 % Spread budget), at a tiny size."""
+@pytest.mark.parametrize("name", ["icem_cpu", "icem_clamp"])
+def test_halfcheetah_recipe_trains_with_its_collection_budget_and_resumes(tmp_path, name):
+    """The CPU recipes of docs/results/halfcheetah.md (a 50 % Spread budget), at a tiny size."""
     from torchrl_aui.training import train
 
-    preset = get_task("pets_halfcheetah").preset("icem_cpu")
+    preset = get_task("pets_halfcheetah").preset(name)
     assert (preset.planner, preset.task_horizon, preset.plan_horizon, preset.online_episodes) == ("icem", 1000, 30, 100)
+    assert preset == get_task("pets_halfcheetah").preset("icem_cpu").replace(
+        state_margin=0.0 if name == "icem_clamp" else None)
     tiny = dict(task_horizon=40, population=8, elites=2, iterations=1, particles=5, epochs=1, hidden=16)
-    first = train("pets_halfcheetah", "icem_cpu", episodes=1, seed=0, out_dir=tmp_path, gate="spread:budget=0.5",
+    first = train("pets_halfcheetah", name, episodes=1, seed=0, out_dir=tmp_path, gate="spread:budget=0.5",
                   progress=False, logger=None, **tiny)
-    resumed = train("pets_halfcheetah", "icem_cpu", episodes=2, seed=0, out_dir=tmp_path, gate="spread:budget=0.5",
+    resumed = train("pets_halfcheetah", name, episodes=2, seed=0, out_dir=tmp_path, gate="spread:budget=0.5",
                     resume=True, progress=False, logger=None, **tiny)
     assert [r["iteration"] for r in resumed.rows] == [0, 1, 2]
     assert resumed.rows[1]["episode_reward"] == first.rows[1]["episode_reward"]
     assert 0 < resumed.rows[2]["replans"] < 40
+    if name == "icem_clamp":  # the bounds are fitted on the buffer and saved with the model
+        assert bool(torch.isfinite(resumed.model.state_low).all()) and bool((resumed.model.state_low < 0).any())
+        assert "state_high" in torch.load(tmp_path / "checkpoint.pt", weights_only=False)["model"]
 
 
 def test_inverted_pendulum_termination_matches_env():
