@@ -78,7 +78,9 @@ TASK = "cartpole"
 REFERENCE = ("cem", "baseline")
 REWARD_GOAL, FLOPS_GOAL = 0.98, 0.10
 COLUMNS = ("task", "planner", "gate", "seeds", "reward_mean", "reward_std", "flops_per_episode",
-           "flops_ratio_vs_pets_cem", "replan_rate")
+           "flops_ratio_vs_pets_cem", "replan_rate", "refresh")
+"""The CSV's columns; ``refresh`` is the graded-replanning setting (``benchmarks/refresh_frontier.py``), ``none``
+for the rows of this script."""
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -116,7 +118,7 @@ def summarise(planner: str, gate: str, records: list[dict], reference_flops: flo
     return {"task": task, "planner": planner, "gate": gate, "seeds": len(records),
             "reward_mean": statistics.fmean(rewards), "reward_std": statistics.pstdev(rewards),
             "flops_per_episode": flops, "flops_ratio_vs_pets_cem": flops / reference_flops,
-            "replan_rate": sum(r["replans"] for r in records) / sum(r["steps"] for r in records)}
+            "replan_rate": sum(r["replans"] for r in records) / sum(r["steps"] for r in records), "refresh": "none"}
 
 
 def best_points(rows: list[dict]) -> dict:
@@ -174,7 +176,7 @@ def write_rows(path: str | Path, rows: list[dict]) -> Path:
     kept = []
     if path.exists():
         with open(path, newline="") as f:
-            kept = [r for r in csv.DictReader(f) if r["task"] not in tasks]
+            kept = [{**r, "refresh": r.get("refresh") or "none"} for r in csv.DictReader(f) if r["task"] not in tasks]
     path.parent.mkdir(parents=True, exist_ok=True)
     with open(path, "w", newline="") as f:
         writer = csv.DictWriter(f, fieldnames=COLUMNS)

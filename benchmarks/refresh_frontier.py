@@ -24,6 +24,9 @@ import csv
 import math
 from pathlib import Path
 
+import importlib.util
+import sys
+
 from torchrl_aui.analysis import paired_vs_nskip
 from torchrl_aui.experiments import SweepRunner, run_episode
 from torchrl_aui.io import read_jsonl
@@ -107,6 +110,33 @@ def report(records: list[dict], reference: list[dict]) -> list[dict]:
     return rows
 
 
+def _compute_frontier():
+    """``benchmarks/compute_frontier.py`` as a module (benchmarks/ is not a package)."""
+    name = "compute_frontier"
+    if name not in sys.modules:
+        spec = importlib.util.spec_from_file_location(name, Path(__file__).with_name("compute_frontier.py"))
+        module = importlib.util.module_from_spec(spec)
+        sys.modules[name] = module
+        spec.loader.exec_module(module)
+    return sys.modules[name]
+
+
+def frontier_rows(rows: list[dict], records: list[dict], task: str) -> list[dict]:
+    """``rows`` as rows of ``compute_frontier.csv`` (its ``COLUMNS``), the refresh setting spelt out."""
+    out = []
+    for row in rows:
+        spec, refresh, *cheap = SETTINGS[row["setting"]]
+        eps = [r for r in records if r["setting"] == row["setting"]]
+        per_episode = sum(flops(r) for r in eps) / len(eps)
+        text = "none" if refresh is None else " ".join(
+            [refresh, *(f"{k}={v}" for k, v in (cheap[0] if cheap else CHEAP).items())])
+        out.append({"task": task, "planner": "icem", "gate": spec, "seeds": row["seeds"],
+                    "reward_mean": row["reward_mean"], "reward_std": row["reward_std"],
+                    "flops_per_episode": per_episode, "flops_ratio_vs_pets_cem": row["flops_vs_pets_cem"],
+                    "replan_rate": row["replan_rate"], "refresh": text})
+    return out
+
+
 def markdown(rows: list[dict]) -> str:
     def fmt(r):
         diff = (f"{r['diff_mean']:+.1f} [{r['diff_ci_low']:+.1f}, {r['diff_ci_high']:+.1f}]"
@@ -127,6 +157,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--reference", required=True, help="episodes.jsonl holding PETS-CEM ('baseline') episodes")
     p.add_argument("--seeds", type=int, nargs="+", default=list(range(10)), metavar="SEED")
     p.add_argument("--out", default="runs/refresh_frontier")
+    p.add_argument("--csv", default=None, help="also write the rows into this compute_frontier.csv (its rows of "
+                   "--task replaced, the others kept)")
+    p.add_argument("--task", default="cartpole_seed1", help="the task name of the rows in --csv")
     SweepRunner.add_arguments(p)
     return p
 
@@ -149,6 +182,8 @@ def main(argv=None) -> list[dict]:
         writer = csv.DictWriter(f, fieldnames=list(dict.fromkeys(k for r in rows for k in r)))
         writer.writeheader()
         writer.writerows(rows)
+    if args.csv:
+        _compute_frontier().write_rows(args.csv, frontier_rows(rows, records, args.task))
     table = markdown(rows)
     (out / "table.md").write_text(table)
     print(table, end="")

@@ -323,9 +323,15 @@ def test_refresh_frontier_compares_graded_settings_with_nskip_at_equal_flops(che
     assert by["nskip5"]["flops_vs_pets_cem"] < by["nskip1"]["flops_vs_pets_cem"] < by["nskip0"]["flops_vs_pets_cem"]
     assert "diff_mean" in graded and "diff_mean" not in by["nskip1"]
     assert len(list(csv.DictReader(open(tmp_path / "out" / "table.csv")))) == 4
+    frontier = tmp_path / "compute_frontier.csv"
+    frontier.write_text("task,planner,gate,seeds,reward_mean,reward_std,flops_per_episode,flops_ratio_vs_pets_cem,"
+                        "replan_rate\ncartpole,cem,baseline,10,176.8,0.7,8.3e12,1,1\n")
     again = bench.main(["--checkpoint", checkpoint, "--reference", str(reference), "--seeds", "0", "1",
-                        "--out", str(tmp_path / "out")])  # resumes: nothing runs again
+                        "--out", str(tmp_path / "out"), "--csv", str(frontier)])  # resumes: nothing runs again
     assert again == rows
+    written = list(csv.DictReader(open(frontier)))
+    assert [(r["task"], r["refresh"]) for r in written[:2]] == [("cartpole", "none"), ("cartpole_seed1", "none")]
+    assert written[-1]["gate"] == "nskip:n=24" and written[-1]["refresh"] == "nskip:n=1 population=4 elites=2 iterations=1"
     with pytest.raises(SystemExit, match="lacks PETS"):
         bench.main(["--checkpoint", checkpoint, "--reference", str(reference), "--seeds", "7",
                     "--out", str(tmp_path / "x")])
