@@ -51,14 +51,12 @@ SETTINGS = {
     "spread 0.1 + refresh every 2nd step": ("spread:tau=0.1", "nskip:n=1"),
     "refresh(36) every step": ("nskip:n=24", "nskip:n=0", {**CHEAP, "population": 36}),
     "refresh(76) every step": ("nskip:n=24", "nskip:n=0", {**CHEAP, "population": 76}),
-    "nskip9 + refresh every step": ("nskip:n=9", "nskip:n=0"),
-    "nskip3 + refresh every step": ("nskip:n=3", "nskip:n=0"),
 }
 """``setting: (gate spec, refresh gate spec or None[, refresh planner])``, the refresh planner :data:`CHEAP`
 unless given. N-Skip(24) keeps a plan until it is used up; with a refresh every k steps a plan never gets that old,
-so its settings plan fully once. The first 15 were fixed before any episode ran; the last four, for 4 and 8 % of
-PETS-CEM's FLOPs (a 2x and a 4x larger refresh, and a refresh on top of N-Skip(9) and N-Skip(3)), after the first
-15 had been seen."""
+so its settings plan fully once (and N-Skip(n) under a refresh at every step never replans fully either: a refresh
+restarts the plan's age). The first 15 were fixed before any episode ran; the last two, for 4 and 8 % of
+PETS-CEM's FLOPs (a refresh of 36 and 76 candidates), after the first 15 had been seen."""
 
 
 def jobs(checkpoint: str, seeds) -> list[dict]:
