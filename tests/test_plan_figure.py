@@ -157,6 +157,27 @@ def test_experiment_one_rerun_earns_run_episodes_reward(checkpoint, tmp_path):
     assert sorted(int(g.split(":")[1]) for g in projections) == judged
 
 
+def test_a_refreshed_episode_draws_each_refresh_as_a_new_plan_and_earns_run_episodes_reward(checkpoint, tmp_path):
+    refresh = {"gate": "nskip:n=1", "population": 5, "iterations": 1}
+    job = {"checkpoint": checkpoint, "spec": "nskip:n=5", "seed": 2, "planner": {"plan_horizon": 6}, "refresh": refresh}
+    td, fig = plan_against_reality(checkpoint, "nskip:n=5", 2, planner={"plan_horizon": 6}, refresh=refresh,
+                                   out=tmp_path / "refresh.png")
+    record = run_episode(job)
+    assert float(td["next", "reward"].sum()) == record["reward"]
+    assert "".join("1" if x else "0" for x in td[K.GATE_REFRESH].reshape(-1).tolist()) == record["refreshed"]
+    refreshed = td[K.GATE_REFRESH].reshape(-1).nonzero().squeeze(-1).tolist()
+    assert refreshed and f"{len(refreshed)} refreshes (gate nskip:n=1; population 5, iterations 1)" in \
+        fig._suptitle.get_text()
+    plans = episode_plans(td)
+    assert [p.start for p in plans if p.refreshed] == refreshed
+    assert len(plans) == len(refreshed) + int(td[K.GATE_REPLAN].sum())
+    marker = artists(fig.axes[0], "refresh")["refresh"]
+    assert marker.get_xdata().tolist() == refreshed
+    assert any("refresh" in t.get_text() for t in fig.axes[0].get_legend().get_texts())
+    plain = plan_against_reality(checkpoint, "nskip:n=5", 2, planner={"plan_horizon": 6})[1]
+    assert not artists(plain.axes[0], "refresh")
+
+
 @pytest.mark.parametrize("spec", ["fut:beta=1,lookahead=1", "bicho:beta=2,lookahead=3",
                                   "bicho:beta=50,lookahead=4,align=plan_start,window=shrinking"])
 def test_reprojection_replayed_is_what_the_gate_compared(checkpoint, spec):
@@ -217,3 +238,7 @@ def test_example_script(checkpoint, tmp_path, examples, capsys):
     assert math.isfinite(float(rollouts["baseline", 0]["next", "reward"].sum()))
     with pytest.raises(ValueError, match="unknown field 'hidden'"):
         script.main(["--checkpoint", checkpoint, "--set", "hidden=3", "--out", str(tmp_path)])
+    graded = script.main(["--checkpoint", checkpoint, "--gates", "nskip:n=4", "--seeds", "1", "--set", "plan_horizon=5",
+                          "--refresh", "nskip:n=0", "population=5", "iterations=1", "--out", str(tmp_path / "g")])
+    assert [p.name for p in (tmp_path / "g").iterdir()] == ["nskip_n4_refresh_nskip_n0_seed1.png"]
+    assert int(graded["nskip:n=4", 1][K.GATE_REFRESH].sum()) > 0

@@ -152,7 +152,7 @@ def run_episode(job: Mapping[str, Any]) -> dict:
     preset = loaded.preset.replace(**planner_cfg)
     planner = make_planner(loaded.task, loaded.model, preset)
     policy = GatedPlanner(planner, pretrained_gate(job["spec"], job["checkpoint"], device),
-                          _refresh(job.get("refresh"), loaded, preset, job["checkpoint"], device))
+                          make_refresh(job.get("refresh"), loaded, preset, job["checkpoint"], device))
     burn_in = check_burn_in(job.get("burn_in", BURN_IN)) if policy.gate.learns_online else 0
     if burn_in:
         _burn_in(policy, loaded, preset, (job["checkpoint"], job["spec"], json.dumps(planner_cfg, sort_keys=True),
@@ -182,7 +182,7 @@ def run_episode(job: Mapping[str, Any]) -> dict:
 
 
 
-def _refresh(setting: Mapping[str, Any] | None, loaded, preset, checkpoint, device) -> Refresh | None:
+def make_refresh(setting: Mapping[str, Any] | None, loaded, preset, checkpoint, device) -> Refresh | None:
     """The :class:`~torchrl_aui.gated.Refresh` of a job's ``"refresh"`` setting, or ``None``."""
     if setting is None:
         return None

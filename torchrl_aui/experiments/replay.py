@@ -48,7 +48,7 @@ from ..viz.plans import (PROJECTION_OBS_LOC, PROJECTION_OBS_MODEL_SCALE, PROJECT
                            PROJECTION_REWARD_LOC, PROJECTION_REWARD_SCALE, PROJECTION_SCORE, PROJECTION_STEP,
                            default_dims, plot_plan_against_reality)
 from ..tasks import make_env
-from .exp1 import ENV_SEED_OFFSET
+from .exp1 import ENV_SEED_OFFSET, make_refresh
 from .options import check_planner
 from ..training.checkpoint import load_checkpoint
 from .pretrained import pretrained, pretrained_gate
@@ -178,8 +178,12 @@ def reproject(rollout: TensorDictBase, gate, *, rng_states: Sequence | None = No
 
 
 def episode_rollout(checkpoint: str | os.PathLike, spec: str, seed: int, *,
-                    planner: Mapping[str, Any] | None = None) -> tuple[TensorDictBase, GatedPlanner, RngTape]:
+                    planner: Mapping[str, Any] | None = None,
+                    refresh: Mapping[str, Any] | None = None) -> tuple[TensorDictBase, GatedPlanner, RngTape]:
     """The rollout of the Experiment I episode ``(checkpoint, spec, seed)``, as :func:`run_episode` runs it.
+
+    ``refresh`` is a job's ``{"gate": spec, **planner overrides}`` setting (graded replanning, see
+    :func:`~torchrl_aui.experiments.run_episode`).
 
     Returns ``(td, policy, tape)``: the rollout ``[T]``, the gated planner
     that ran it (its gate under ``policy.gate``, its counters) and the
@@ -190,7 +194,8 @@ def episode_rollout(checkpoint: str | os.PathLike, spec: str, seed: int, *,
     planner_cfg = check_planner(planner)
     loaded = pretrained(checkpoint)
     preset = loaded.preset.replace(**planner_cfg)
-    policy = GatedPlanner(make_planner(loaded.task, loaded.model, preset), pretrained_gate(spec, checkpoint))
+    policy = GatedPlanner(make_planner(loaded.task, loaded.model, preset), pretrained_gate(spec, checkpoint),
+                          refresh=make_refresh(refresh, loaded, preset, checkpoint, "cpu"))
     env = policy.prepare_env(make_env(loaded.task))
     env.set_seed(ENV_SEED_OFFSET + seed)
     torch.manual_seed(seed)
@@ -235,7 +240,8 @@ def model_name(checkpoint: str | os.PathLike) -> str:
 
 
 def plan_against_reality(checkpoint: str | os.PathLike, spec: str, seed: int, *,
-                         planner: Mapping[str, Any] | None = None, out: str | os.PathLike | None = None,
+                         planner: Mapping[str, Any] | None = None, refresh: Mapping[str, Any] | None = None,
+                         out: str | os.PathLike | None = None,
                          dims: Sequence[int] | Sequence[tuple[int, str]] | None = None,
                          dim_names: Sequence[str] | None = None, reprojections: bool = True,
                          xlim: tuple[float, float] | None = None):
@@ -246,6 +252,9 @@ def plan_against_reality(checkpoint: str | os.PathLike, spec: str, seed: int, *,
         spec: the gate spec (``"baseline"``, ``"nskip:n=3"``, ``"fut:beta=4,lookahead=1"``...).
         seed: the episode seed (env seed ``10000 + seed``).
         planner: planner-size overrides (:data:`~torchrl_aui.experiments.options.PLANNER_FIELDS`).
+        refresh: graded replanning, ``{"gate": spec, **planner overrides}``
+            (as a job of :func:`~torchrl_aui.experiments.run_episode`); its
+            refreshed steps start new plans, marked on the figure.
         out: a folder (the figure is saved there as :func:`plan_figure_name`
             names it) or a ``.png`` path; None: not saved.
         dims, dim_names: the state dims drawn; default the task's
@@ -260,7 +269,7 @@ def plan_against_reality(checkpoint: str | os.PathLike, spec: str, seed: int, *,
         ``td["next", "reward"].sum()`` is :func:`run_episode`'s reward for
         the same job.
     """
-    td, policy, tape = episode_rollout(checkpoint, spec, seed, planner=planner)
+    td, policy, tape = episode_rollout(checkpoint, spec, seed, planner=planner, refresh=refresh)
     gate = policy.gate
     if reprojections and getattr(gate, "needs_planner", False):
         reproject(td, gate, rng_states=tape.states)
@@ -268,8 +277,13 @@ def plan_against_reality(checkpoint: str | os.PathLike, spec: str, seed: int, *,
     T = td.batch_size[0]
     replans = int(td[K.GATE_REPLAN].sum())
     sizes = ", ".join(f"{k} {v}" for k, v in check_planner(planner).items()) or "preset planner"
+    refreshed = ""
+    if refresh is not None:
+        cheap = ", ".join(f"{k} {v}" for k, v in refresh.items() if k != "gate")
+        refreshed = (f", {int(td[K.GATE_REFRESH].sum())} refreshes (gate {refresh['gate']}"
+                     f"{'; ' + cheap if cheap else ''})")
     title = (f"{gate_label(spec)} on {loaded.task.name}, seed {seed}: reward {float(td['next', 'reward'].sum()):.1f}, "
-             f"{replans} replans in {T} steps ({100 * replans / T:.0f} %)\ngate {spec}; planner: {sizes}\n"
+             f"{replans} replans in {T} steps ({100 * replans / T:.0f} %){refreshed}\ngate {spec}; planner: {sizes}\n"
              f"model: {model_name(checkpoint)}")
     if dims is None:
         dims = default_dims(loaded.task.name, td[K.OBSERVATION].shape[-1])

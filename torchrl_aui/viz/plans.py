@@ -19,7 +19,9 @@
   episode);
 * markers at the replanning steps: filled where the gate was consulted and
   refused the plan, hollow where the replan was forced (first step, plan used
-  up), i.e. where ``("gate", "score")`` is NaN;
+  up), i.e. where ``("gate", "score")`` is NaN; with graded replanning
+  (``("gate", "refresh")``, :class:`~torchrl_aui.gated.Refresh`), a refreshed
+  step starts a new plan too and is marked with an orange diamond;
 * underneath, the gate's score ``("gate", "score")`` at every step where it
   was consulted (log axis; symmetric log when a score is ``<= 0``), coloured
   by the decision it led to, with the threshold when one is given.
@@ -32,7 +34,7 @@ state at ``t``; its step ``j`` is drawn at ``t + j + 1`` (reward: ``t + j``).
 
 Every plotted artist carries a ``gid`` (``"real"``, ``"plan:<t0>"``,
 ``"plan-tail:<t0>"``, ``"projection:<t>"``, ``"replan:gate"``,
-``"replan:forced"``, ``"score:kept"``, ``"score:replan"``, ``"threshold"``),
+``"replan:forced"``, ``"refresh"``, ``"score:kept"``, ``"score:replan"``, ``"threshold"``),
 so a test or a user can find them in ``fig.axes[i]``.
 
 This module uses only keys (layer 1): it imports nothing of the planner or
@@ -105,6 +107,7 @@ class EpisodePlan:
         obs_loc, obs_scale: ``[H, O]`` imagined state after action ``k``.
         reward_loc, reward_scale: ``[H]`` imagined reward of transition ``k``.
         forced: the replan was forced (the gate's score is NaN at ``start``).
+        refreshed: the plan is a refresh of the one before, not a replan.
     """
 
     start: int
@@ -114,6 +117,7 @@ class EpisodePlan:
     reward_loc: torch.Tensor
     reward_scale: torch.Tensor
     forced: bool
+    refreshed: bool = False
 
 
 def default_dims(task: str | None, obs_dim: int) -> tuple[tuple[int, str], ...]:
@@ -151,23 +155,31 @@ def _check_rollout(td) -> int:
 
 
 def episode_plans(td) -> list[EpisodePlan]:
-    """The plans of a rollout ``[T]``, one per replanning step, in time order.
+    """The plans of a rollout ``[T]``, one per replanning (or refreshed) step, in time order.
 
     Raises:
         KeyError: a key of the planner or the gate is missing (the message names it).
     """
     T = _check_rollout(td)
     replan = _get(td, K.GATE_REPLAN).reshape(T).bool()
+    refresh = _refreshed(td, T)
     score = _get(td, K.GATE_SCORE).reshape(T)
-    starts = replan.nonzero().squeeze(-1).tolist()
+    starts = (replan | refresh).nonzero().squeeze(-1).tolist()
     loc, scale = _get(td, K.PLAN_OBS_LOC), _get(td, K.PLAN_OBS_SCALE)
     rloc, rscale = _get(td, K.PLAN_REWARD_LOC), _get(td, K.PLAN_REWARD_SCALE)
     plans = []
     for n, t0 in enumerate(starts):
         until = starts[n + 1] if n + 1 < len(starts) else T
         plans.append(EpisodePlan(t0, until, loc[t0].float(), scale[t0].float(), rloc[t0].reshape(-1).float(),
-                                 rscale[t0].reshape(-1).float(), bool(torch.isnan(score[t0]))))
+                                 rscale[t0].reshape(-1).float(), bool(torch.isnan(score[t0]) & replan[t0]),
+                                 bool(refresh[t0] & ~replan[t0])))
     return plans
+
+
+def _refreshed(td, T: int) -> torch.Tensor:
+    """``[T]``: the steps whose plan was refreshed (all ``False`` in a rollout without a refresh)."""
+    refresh = td.get(K.GATE_REFRESH, None)
+    return torch.zeros(T, dtype=torch.bool) if refresh is None else refresh.reshape(T).bool()
 
 
 def _dims(td, dims, dim_names) -> list[tuple[int, str]]:
@@ -231,6 +243,7 @@ class _Episode:
         self.states = torch.cat([obs, last])  # [T + 1, O]: s_0 .. s_T
         self.rewards = _get(td, NEXT_REWARD).reshape(T).float()
         self.replan = _get(td, K.GATE_REPLAN).reshape(T).bool()
+        self.refresh = _refreshed(td, T) & ~self.replan
         self.score = _get(td, K.GATE_SCORE).reshape(T).float()
         self.plans = episode_plans(td)
         H = self.plans[0].obs_loc.shape[0] if self.plans else 0
@@ -339,6 +352,9 @@ class _Episode:
                 gid="replan:gate", zorder=6)
         ax.plot(t[forced], values[forced], ls="none", marker="o", ms=ms + 1, mfc="none", mec="0.2", mew=1.0,
                 gid="replan:forced", zorder=6)
+        if bool(self.refresh.any()):
+            ax.plot(t[self.refresh], values[self.refresh], ls="none", marker="D", ms=max(ms - 1, 2),
+                    color="tab:orange", mec="k", mew=0.3, gid="refresh", zorder=6)
 
     # ------------------------------------------------------------------ score
     def score_panel(self, ax, threshold: float | None) -> None:
@@ -366,7 +382,7 @@ class _Episode:
         ax.grid(alpha=0.3, which="major")
 
 
-def _legend(ax, has_projection: bool, threshold) -> None:
+def _legend(ax, has_projection: bool, threshold, has_refresh: bool = False) -> None:
     from matplotlib.lines import Line2D
     from matplotlib.patches import Patch
 
@@ -376,6 +392,9 @@ def _legend(ax, has_projection: bool, threshold) -> None:
                Line2D([], [], color="C0", lw=0.7, ls="--", alpha=0.6, label="plan beyond the next replan"),
                Line2D([], [], ls="none", marker="v", color="tab:red", mec="k", label="replan (gate refused the plan)"),
                Line2D([], [], ls="none", marker="o", mfc="none", mec="0.3", label="replan (forced: start / used up)")]
+    if has_refresh:
+        handles.append(Line2D([], [], ls="none", marker="D", color="tab:orange", mec="k",
+                              label="refresh (cheap re-optimisation of the kept plan)"))
     if has_projection:
         handles += [Line2D([], [], color="tab:green", ls=":", marker="o", ms=3, label="re-projection, plan kept"),
                     Line2D([], [], color="tab:red", ls=":", marker="o", ms=3, label="re-projection, plan dropped")]
@@ -435,7 +454,7 @@ def plot_plan_against_reality(rollout_td, *, dims: Sequence[int] | Sequence[tupl
         ax.grid(alpha=0.3)
     axes[-1].set_xlabel("env step")
     axes[-1].set_xlim(*(xlim if xlim is not None else (-0.5, episode.T + 0.5)))
-    _legend(axes[0], projections and episode.projection is not None, threshold)
+    _legend(axes[0], projections and episode.projection is not None, threshold, bool(episode.refresh.any()))
     if title:
         fig.suptitle(title, fontsize=10)
     fig.tight_layout()
