@@ -24,9 +24,6 @@ import csv
 import math
 from pathlib import Path
 
-import importlib.util
-import sys
-
 from torchrl_aui.analysis import paired_vs_nskip
 from torchrl_aui.experiments import SweepRunner, run_episode
 from torchrl_aui.io import read_jsonl
@@ -108,17 +105,6 @@ def report(records: list[dict], reference: list[dict]) -> list[dict]:
     return rows
 
 
-def _compute_frontier():
-    """``benchmarks/compute_frontier.py`` as a module (benchmarks/ is not a package)."""
-    name = "compute_frontier"
-    if name not in sys.modules:
-        spec = importlib.util.spec_from_file_location(name, Path(__file__).with_name("compute_frontier.py"))
-        module = importlib.util.module_from_spec(spec)
-        sys.modules[name] = module
-        spec.loader.exec_module(module)
-    return sys.modules[name]
-
-
 def frontier_rows(rows: list[dict], records: list[dict], task: str) -> list[dict]:
     """``rows`` as rows of ``compute_frontier.csv`` (its ``COLUMNS``), the refresh setting spelt out."""
     out = []
@@ -181,7 +167,9 @@ def main(argv=None) -> list[dict]:
         writer.writeheader()
         writer.writerows(rows)
     if args.csv:
-        _compute_frontier().write_rows(args.csv, frontier_rows(rows, records, args.task))
+        from compute_frontier import write_rows  # benchmarks/compute_frontier.py: a script beside this one
+
+        write_rows(args.csv, frontier_rows(rows, records, args.task))
     table = markdown(rows)
     (out / "table.md").write_text(table)
     print(table, end="")

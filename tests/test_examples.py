@@ -1,5 +1,6 @@
 """The example scripts run end to end on the tiny task (CleanRL-style smoke tests)."""
 import json
+from pathlib import Path
 
 import pytest
 from conftest import load_script
@@ -323,6 +324,7 @@ def test_refresh_frontier_compares_graded_settings_with_nskip_at_equal_flops(che
     assert by["nskip5"]["flops_vs_pets_cem"] < by["nskip1"]["flops_vs_pets_cem"] < by["nskip0"]["flops_vs_pets_cem"]
     assert "diff_mean" in graded and "diff_mean" not in by["nskip1"]
     assert len(list(csv.DictReader(open(tmp_path / "out" / "table.csv")))) == 4
+    monkeypatch.syspath_prepend(str(Path(bench.__file__).parent))  # as when the script runs from its folder
     frontier = tmp_path / "compute_frontier.csv"
     frontier.write_text("task,planner,gate,seeds,reward_mean,reward_std,flops_per_episode,flops_ratio_vs_pets_cem,"
                         "replan_rate\ncartpole,cem,baseline,10,176.8,0.7,8.3e12,1,1\n")
