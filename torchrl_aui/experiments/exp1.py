@@ -68,10 +68,10 @@ from ..gated import GatedPlanner, Refresh
 from ..gates import GATES, gate_label, parse_gate_spec
 from ..io import NUMBER, FolderLock, read_jsonl
 from ..tasks import make_env
+from ..training.hooks import REFRESH_COUNTERS
 from ..viz.style import new_figure, save_figure
 from ..viz.tables import markdown_table
 from ..viz.video import FrameCapture, video_name, video_paths, write_clip
-from ..training.hooks import REFRESH_COUNTERS
 from .options import check_gate_specs, check_log_planner, check_planner, check_seeds, device_field
 from .paper import PAPER, PAPER_COLUMNS, SWEEPS
 from .pretrained import pretrained, pretrained_gate
@@ -178,8 +178,6 @@ def run_episode(job: Mapping[str, Any]) -> dict:
     if capture is not None:
         record["video"] = [str(path) for path in write_clip(capture.take(), video)]
     return record
-
-
 
 
 def make_refresh(setting: Mapping[str, Any] | None, loaded, preset, checkpoint, device) -> Refresh | None:

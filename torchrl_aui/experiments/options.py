@@ -19,7 +19,6 @@ PRESET_FIELDS = tuple(f.name for f in dataclasses.fields(Preset))
 """Every field of :class:`~torchrl_aui.tasks.Preset`: what training's ``--set`` (and ``overrides``) may change."""
 
 
-
 def _value(text: str):
     return None if text.lower() == "none" else parse_value(text)
 
