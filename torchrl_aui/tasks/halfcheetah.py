@@ -94,9 +94,9 @@ ICEM_CPU_PRESET = Preset(
     weight_decays=DECAYS_3X200, online_episodes=100, planner="icem",
 )
 
-# icem_cpu with the model's predicted means clamped to the range of the training states (state_margin 0): with
-# icem_cpu the planner came to pick actions for the rewards of diverging rollouts, and the training curve fell
-# after episode 24 (docs/results/halfcheetah.md, "Why the curve fell").
+# icem_cpu with the model's predicted means clamped to the range of the training states (state_margin 0), so that
+# the planner cannot choose actions for the rewards of diverging rollouts (docs/results/halfcheetah.md, "Why the
+# curve fell").
 ICEM_CLAMP_PRESET = ICEM_CPU_PRESET.replace(state_margin=0.0)
 
 HALFCHEETAH = register_task(
