@@ -41,8 +41,9 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def episode(checkpoint: str, margin: float | None, seed: int, steps: int) -> dict:
-    task, preset, trained, buffer = load_pretrained(checkpoint)
+def episode(loaded: tuple, margin: float | None, seed: int, steps: int) -> dict:
+    """One paired episode; ``loaded`` is :func:`~torchrl_aui.training.load_pretrained`'s result."""
+    task, preset, trained, buffer = loaded
     model = make_model(task, preset.replace(state_margin=margin)).eval()
     model.load_state_dict(trained.state_dict(), strict=False)
     states = buffer["next", "observation"]
@@ -76,11 +77,12 @@ def episode(checkpoint: str, margin: float | None, seed: int, steps: int) -> dic
 def main(argv=None):
     args = build_parser().parse_args(argv)
     torch.set_num_threads(1)
+    loaded = load_pretrained(args.checkpoint)
     rows = []
     for text in args.margins:
         margin = None if text == "none" else float(text)
         for seed in args.seeds:
-            rows.append(episode(args.checkpoint, margin, seed, args.steps))
+            rows.append(episode(loaded, margin, seed, args.steps))
             print(", ".join(f"{k} {rows[-1][k]:.4g}" if isinstance(rows[-1][k], float) else f"{k} {rows[-1][k]}"
                             for k in FIELDS), flush=True)
     if args.out:

@@ -21,7 +21,7 @@ import argparse
 from pathlib import Path
 
 from torchrl_aui.experiments import plan_against_reality, pretrained
-from torchrl_aui.experiments.options import PLANNER_FIELDS, parse_overrides
+from torchrl_aui.experiments.options import PLANNER_FIELDS, parse_overrides, parse_refresh
 from torchrl_aui.experiments.replay import plan_figure_name, score_threshold
 from torchrl_aui.gates import gate_label, make_gate
 from torchrl_aui.viz.plans import plot_plan_overview
@@ -44,9 +44,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv=None):
     args = build_parser().parse_args(argv)
     planner, out = parse_overrides(args.sets, PLANNER_FIELDS), Path(args.out)
-    refresh = None
-    if args.refresh:
-        refresh = {"gate": args.refresh[0], **parse_overrides(args.refresh[1:], PLANNER_FIELDS, what="--refresh")}
+    refresh = parse_refresh(args.refresh)
     task, rollouts = pretrained(args.checkpoint).task.name, {}
     for seed in args.seeds:
         for spec in args.gates:

@@ -14,7 +14,7 @@ import torch
 
 from . import keys as K
 
-__all__ = ["EXP1_COLUMNS", "EXP2_COLUMNS", "exp1_row", "exp2_row", "skip_runs", "prediction_errors",
+__all__ = ["EXP1_COLUMNS", "EXP2_COLUMNS", "exp1_row", "exp2_row", "skip_runs", "step_marks", "prediction_errors",
            "MissingRunsError", "interpolate_reward", "paired_vs_nskip", "paired_episodes", "relative_reward"]
 
 EXP1_COLUMNS = ("Rw", "RwSTD", "Rc", "RcSTD", "RcPer", "i mean", "i STD", "RwMin", "RwMax", "wall [s]")
@@ -38,6 +38,16 @@ def prediction_errors(td) -> tuple[torch.Tensor, torch.Tensor] | None:
     pred = loc.gather(1, step.view(-1, 1, 1).expand(-1, 1, loc.shape[-1])).squeeze(1)
     err = (td["next", "observation"].reshape(pred.shape) - pred).norm(dim=-1)
     return err, step
+
+
+def step_marks(flags) -> str:
+    """A per-step flag tensor as ``"0"``/``"1"`` per step, as the records write ``replanned`` and ``refreshed``.
+
+    Examples:
+        >>> step_marks(torch.tensor([[True], [False], [True]]))
+        '101'
+    """
+    return "".join("1" if x else "0" for x in flags.reshape(-1).tolist())
 
 
 def skip_runs(replanned: Sequence[bool]) -> list[int]:

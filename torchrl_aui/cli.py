@@ -27,7 +27,7 @@ from .experiments.calibration import calibrate_gates
 from .experiments.compare import NSKIP, TARGETS, compare_gates
 from .experiments.exp1 import BURN_IN, run_exp1
 from .experiments.exp2 import DEFAULT_GATES, exp2_report, run_exp2
-from .experiments.options import PLANNER_FIELDS, PRESET_FIELDS, parse_overrides
+from .experiments.options import PLANNER_FIELDS, PRESET_FIELDS, parse_overrides, parse_refresh
 from .experiments.sweep import SweepRunner
 from .gates import gate_label
 from .io import FolderLockedError, LoadError
@@ -86,13 +86,6 @@ def train_arguments(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
                    "elites=4 iterations=1 keep_elites=0.75 (default: no refresh)")
     _imports(p)
     return p
-
-
-def _refresh_setting(items: list[str] | None) -> dict | None:
-    """``--refresh SPEC KEY=VALUE...`` as train's ``refresh`` setting."""
-    if not items:
-        return None
-    return {"gate": items[0], **parse_overrides(items[1:], PLANNER_FIELDS, what="--refresh")}
 
 
 def exp1_arguments(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
@@ -200,7 +193,7 @@ def _train(args) -> None:
 
     get_task(args.task)
     overrides = parse_overrides(args.sets, PRESET_FIELDS)
-    refresh = _refresh_setting(args.refresh)
+    refresh = parse_refresh(args.refresh)
     root = Path(args.out or f"runs/{args.task}")
     for spec in args.gates:
         for seed in args.seeds:

@@ -62,13 +62,14 @@ from tensordict import TensorDictBase
 from tqdm.auto import tqdm
 
 from .. import keys as K
-from ..analysis import EXP1_COLUMNS, exp1_row, prediction_errors, skip_runs
+from ..analysis import EXP1_COLUMNS, exp1_row, prediction_errors, skip_runs, step_marks
 from ..factory import make_planner
 from ..gated import GatedPlanner, Refresh
 from ..gates import GATES, gate_label, parse_gate_spec
 from ..io import NUMBER, FolderLock, read_jsonl
 from ..tasks import make_env
 from ..training.hooks import REFRESH_COUNTERS
+from ..training.online import make_refresh as training_refresh
 from ..viz.style import new_figure, save_figure
 from ..viz.tables import markdown_table
 from ..viz.video import FrameCapture, video_name, video_paths, write_clip
@@ -173,7 +174,7 @@ def run_episode(job: Mapping[str, Any]) -> dict:
     record = {**head, **_episode_fields(td, policy, preset.plan_horizon, wall)}
     if policy.refresh is not None:
         record["refresh"] = dict(job["refresh"])
-        record["refreshed"] = "".join("1" if x else "0" for x in td[K.GATE_REFRESH].reshape(-1).tolist())
+        record["refreshed"] = step_marks(td[K.GATE_REFRESH])
         record.update({name: policy.counters[name] for name in REFRESH_COUNTERS})
     if capture is not None:
         record["video"] = [str(path) for path in write_clip(capture.take(), video)]
@@ -181,14 +182,10 @@ def run_episode(job: Mapping[str, Any]) -> dict:
 
 
 def make_refresh(setting: Mapping[str, Any] | None, loaded, preset, checkpoint, device) -> Refresh | None:
-    """The :class:`~torchrl_aui.gated.Refresh` of a job's ``"refresh"`` setting, or ``None``."""
-    if setting is None:
-        return None
-    if not isinstance(setting, Mapping) or "gate" not in setting:
-        raise ValueError(f"a job's refresh must be {{'gate': spec, **planner overrides}}, got {setting!r}")
-    overrides = check_planner({k: v for k, v in setting.items() if k != "gate"})
-    cheap = make_planner(loaded.task, loaded.model, preset.replace(**overrides))
-    return Refresh(cheap, pretrained_gate(setting["gate"], checkpoint, device))
+    """The :class:`~torchrl_aui.gated.Refresh` of a job's ``"refresh"`` setting, or ``None``: its gate is a
+    pre-trained gate of ``checkpoint`` (:func:`~torchrl_aui.training.online.make_refresh`)."""
+    return training_refresh(loaded.task, loaded.model, preset, setting,
+                            gate_of=lambda spec: pretrained_gate(spec, checkpoint, device))
 
 
 _BURNED: dict[tuple, dict] = {}
@@ -238,7 +235,7 @@ def _episode_fields(td: TensorDictBase, policy: GatedPlanner, horizon: int, wall
         "i": sum(runs) / len(runs), "wall": wall,
         **{name: counters[name] for name in ("plan_time", "gate_time", "gate_model_rows", "plan_model_rows",
                                              "plan_flops", "gate_flops")},
-        "replanned": "".join("1" if x else "0" for x in replanned), "score": scores,
+        "replanned": step_marks(td[K.GATE_REPLAN]), "score": scores,
         "rewards": [round(x, 4) for x in td["next", "reward"].reshape(-1).tolist()],
         "err_sum": err_sum.tolist(), "err_cnt": err_cnt.tolist(),
         "err_min": [x if x != float("inf") else None for x in err_min.tolist()],

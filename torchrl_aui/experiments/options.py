@@ -11,7 +11,7 @@ from ..gates.registry import parse_value
 from ..io import read_jsonl
 from ..tasks.task import PLANNER_FIELDS, PLANNERS, Preset
 
-__all__ = ["PLANNER_FIELDS", "PRESET_FIELDS", "check_planner", "parse_planner", "parse_overrides",
+__all__ = ["PLANNER_FIELDS", "PRESET_FIELDS", "check_planner", "parse_planner", "parse_refresh", "parse_overrides",
            "check_log_planner", "check_seeds", "check_rates", "check_positive_int", "check_gate_list",
            "check_gate_specs", "device_field"]
 
@@ -116,6 +116,18 @@ def parse_planner(settings: str | Sequence[str] | None) -> dict:
         {}
     """
     return check_planner(parse_overrides(settings, what="planner"))
+
+
+def parse_refresh(items: Sequence[str] | None) -> dict | None:
+    """``--refresh SPEC KEY=VALUE...`` as a ``refresh`` setting: ``{"gate": SPEC, **planner fields}``; ``None`` if empty.
+
+    Examples:
+        >>> parse_refresh(["nskip:n=0", "population=16", "iterations=1"])
+        {'gate': 'nskip:n=0', 'population': 16, 'iterations': 1}
+    """
+    if not items:
+        return None
+    return {"gate": items[0], **parse_overrides(items[1:], PLANNER_FIELDS, what="--refresh")}
 
 
 def _canonical(planner: Mapping) -> str:

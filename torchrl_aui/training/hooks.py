@@ -52,7 +52,7 @@ from tensordict import TensorDictBase
 from torchrl.data import ReplayBuffer
 from torchrl.trainers import Trainer, TrainerHookBase
 
-from ..analysis import prediction_errors
+from ..analysis import prediction_errors, step_marks
 from ..keys import GATE_REFRESH, GATE_REPLAN
 from ..gates import ReplanGate
 from ..models.train import BootstrapBatches, evaluate, split_holdout
@@ -335,10 +335,9 @@ class EpisodeMetrics(RunHook):
         errors = None if self.ctx.iteration == 0 else prediction_errors(batch)
         self._pred_error = float("nan") if errors is None else float(errors[0].mean())
         replanned = batch.get(GATE_REPLAN, None)
-        self._replanned = "" if replanned is None else "".join("1" if x else "0" for x in replanned.reshape(-1).tolist())
+        self._replanned = "" if replanned is None else step_marks(replanned)
         refreshed = batch.get(GATE_REFRESH, None)
-        self._refreshed = None if refreshed is None else "".join("1" if x else "0"
-                                                                 for x in refreshed.reshape(-1).tolist())
+        self._refreshed = None if refreshed is None else step_marks(refreshed)
         return batch
 
     def record(self) -> None:

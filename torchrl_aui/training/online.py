@@ -14,7 +14,7 @@ import json
 from dataclasses import dataclass
 from functools import partial
 from pathlib import Path
-from typing import Any, Mapping, Sequence
+from typing import Any, Callable, Mapping, Sequence
 
 import torch
 from tensordict.nn import TensorDictModuleBase
@@ -175,7 +175,7 @@ def _train(task: Task, preset: Preset, episodes: int, seed: int, out_dir: Path, 
     model = make_model(task, preset, device=device)
     planner = make_planner(task, model, preset)
     policy = GatedPlanner(planner, make_gate(gate) if isinstance(gate, str) else gate,
-                          refresh=_make_refresh(task, model, preset, refresh))
+                          refresh=make_refresh(task, model, preset, refresh))
     run = _run_fields(task, preset, seed, policy.gate, device, refit_window)
     if policy.refresh is not None:
         run["refresh"] = {**refresh, "gate": describe_gate(policy.refresh.gate)}
@@ -211,8 +211,15 @@ def _train(task: Task, preset: Preset, episodes: int, seed: int, out_dir: Path, 
     return RunResult(ctx.rows, model, planner, policy, out_dir)
 
 
-def _make_refresh(task: Task, model, preset: Preset, setting: Mapping[str, Any] | None) -> Refresh | None:
-    """The :class:`~torchrl_aui.gated.Refresh` of :func:`train`'s ``refresh`` setting, or ``None``."""
+def make_refresh(task: Task, model, preset: Preset, setting: Mapping[str, Any] | None, *,
+                 gate_of: Callable[[str], ReplanGate] = make_gate) -> Refresh | None:
+    """The :class:`~torchrl_aui.gated.Refresh` of a ``{"gate": spec, **planner fields}`` setting, or ``None``.
+
+    The refresh planner is ``preset``'s with those fields replaced, over
+    ``model``; a spec is turned into its gate by ``gate_of`` (a gate object
+    is taken as it is). :func:`train` and the Experiment I jobs read their
+    ``refresh`` settings with it.
+    """
     if setting is None:
         return None
     if not isinstance(setting, Mapping) or "gate" not in setting:
@@ -222,7 +229,7 @@ def _make_refresh(task: Task, model, preset: Preset, setting: Mapping[str, Any] 
     if unknown:
         raise ValueError(f"refresh: {unknown} are not planner fields; accepted: {', '.join(PLANNER_FIELDS)}")
     gate = setting["gate"]
-    return Refresh(make_planner(task, model, preset.replace(**fields)), make_gate(gate) if isinstance(gate, str) else gate)
+    return Refresh(make_planner(task, model, preset.replace(**fields)), gate_of(gate) if isinstance(gate, str) else gate)
 
 
 def _resolve(task: Task | str, preset: Preset | str, episodes: int | None, overrides: dict):
