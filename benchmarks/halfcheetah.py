@@ -5,11 +5,14 @@
     python benchmarks/halfcheetah.py --runs runs/halfcheetah --out docs/results/halfcheetah
 
 Reads every ``<runs>/seed<k>/metrics.csv`` (as far as each run has got: the
-training resumes where it stopped) and writes ``learning.csv`` (seed,
-episode, reward, replanning rate, planning FLOPs, plan / train / episode
-time, cumulative wall time), ``learning.png`` (reward against episode and
-against wall time, with the paper's PETS and a quarter of it) and prints
-the table of every seed's best episode so far.
+training resumes where it stopped) and, where it is there, the run's
+``checkpoint.pt``, whose buffer holds every real step. Writes
+``learning.csv`` (seed, episode, reward, replanning rate, planning FLOPs,
+plan / train / episode time, cumulative wall time, the share of the
+episode's steps the cheetah spent on its back and the first such step),
+``learning.png`` (reward against episode and against wall time, with a
+quarter of the paper's PETS, and the share on its back against episode)
+and prints the table of every seed's best episode so far.
 """
 from __future__ import annotations
 
@@ -18,6 +21,9 @@ import csv
 from pathlib import Path
 
 from torchrl_aui.experiments import read_metrics
+from torchrl_aui.tasks.halfcheetah import upside_down
+from torchrl_aui.training import load_checkpoint
+from torchrl_aui.training.checkpoint import td_from_plain
 from torchrl_aui.viz.style import new_figure, save_figure
 from torchrl_aui.viz.tables import markdown_table
 
@@ -25,13 +31,36 @@ PAPER_PETS = 12764.0
 """The paper's Experiment I PETS reward on HalfCheetah (its appendix table)."""
 
 COLUMNS = ("seed", "iteration", "episode_reward", "replan_rate", "plan_flops", "plan_time", "train_time",
-           "episode_time", "wall_time")
+           "episode_time", "wall_time", "upside_down", "flip_step")
 
 
 def read_runs(runs: Path) -> dict[int, list[dict]]:
-    """``{seed: metrics rows}`` of every ``seed<k>`` run under ``runs`` (:func:`~torchrl_aui.experiments.read_metrics`)."""
-    return {int(path.parent.name.removeprefix("seed")): read_metrics(path)
-            for path in sorted(runs.glob("seed*/metrics.csv"))}
+    """``{seed: metrics rows}`` of every ``seed<k>`` run under ``runs``, with the posture where a checkpoint is there."""
+    curves = {}
+    for path in sorted(runs.glob("seed*/metrics.csv")):
+        rows = read_metrics(path)
+        if (path.parent / "checkpoint.pt").exists():
+            add_posture(rows, path.parent / "checkpoint.pt")
+        curves[int(path.parent.name.removeprefix("seed"))] = rows
+    return curves
+
+
+def add_posture(rows: list[dict], checkpoint: Path) -> None:
+    """Adds ``upside_down`` (share of the episode's steps) and ``flip_step`` (the first, or -1) to each row.
+
+    The checkpoint's buffer holds the real steps of every episode in order, ``row["steps"]`` of each; rows past
+    the buffer (a checkpoint older than the metrics) are left without them.
+    """
+    obs = td_from_plain(load_checkpoint(checkpoint)["buffer"])["observation"]
+    start = 0
+    for row in rows:
+        end = start + int(row["steps"])
+        if end > obs.shape[0]:
+            break
+        back = upside_down(obs[start:end])
+        row["upside_down"] = float(back.float().mean())
+        row["flip_step"] = int(back.nonzero()[0, 0]) if bool(back.any()) else -1
+        start = end
 
 
 def write(curves: dict[int, list[dict]], out: Path) -> str:
@@ -43,12 +72,16 @@ def write(curves: dict[int, list[dict]], out: Path) -> str:
         for seed, rows in curves.items():
             for row in rows:
                 writer.writerow({**{k: row.get(k) for k in COLUMNS}, "seed": seed, "iteration": int(row["iteration"])})
-    fig = new_figure((12, 4.2))
-    by_episode, by_time = fig.subplots(1, 2, sharey=True)
+    fig = new_figure((16, 4.2))
+    by_episode, by_time, posture = fig.subplots(1, 3)
+    by_time.sharey(by_episode)
     for seed, rows in curves.items():
         rewards = [r["episode_reward"] for r in rows]
         by_episode.plot([int(r["iteration"]) for r in rows], rewards, marker="o", ms=2, label=f"seed {seed}")
         by_time.plot([r["wall_time"] / 3600 for r in rows], rewards, marker="o", ms=2, label=f"seed {seed}")
+        known = [r for r in rows if "upside_down" in r]
+        posture.plot([int(r["iteration"]) for r in known], [r["upside_down"] for r in known], marker="o", ms=2,
+                     label=f"seed {seed}")
     for ax in (by_episode, by_time):
         ax.axhline(PAPER_PETS / 4, color="gray", ls="--", lw=1, label="a quarter of the paper's PETS (3191)")
         ax.grid(alpha=0.3)
@@ -57,6 +90,11 @@ def write(curves: dict[int, list[dict]], out: Path) -> str:
     by_time.set_xlabel("wall time [h] (one torch thread, shared CPU)")
     by_episode.legend(fontsize=8)
     by_episode.set_title("PETS HalfCheetah, iCEM 100x3, 50 % Spread budget")
+    posture.set_ylim(-0.02, 1.02)
+    posture.grid(alpha=0.3)
+    posture.set_xlabel("episode")
+    posture.set_ylabel("share of the steps on its back")
+    posture.set_title("cos(rooty) < 0")
     save_figure(fig, out / "learning.png")
     table = []
     for seed, rows in curves.items():
@@ -65,9 +103,11 @@ def write(curves: dict[int, list[dict]], out: Path) -> str:
         table.append([seed, len(planner), f"{best['episode_reward']:.1f}" if best else "",
                       int(best["iteration"]) if best else "",
                       f"{sum(r['replan_rate'] for r in planner) / len(planner):.3f}" if planner else "",
-                      f"{rows[-1]['wall_time'] / 3600:.2f}"])
+                      f"{rows[-1]['wall_time'] / 3600:.2f}",
+                      sum(r.get("upside_down", 0.0) > 0.5 for r in planner)
+                      if all("upside_down" in r for r in planner) else ""])
     return markdown_table(["seed", "planner episodes", "best reward", "at episode", "mean replanning rate",
-                           "wall time [h]"], table)
+                           "wall time [h]", "episodes mostly on its back"], table)
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -300,6 +300,37 @@ def test_halfcheetah_report_reads_each_seeds_metrics_as_far_as_it_got(tmp_path, 
         bench.main(["--runs", str(tmp_path / "none")])
 
 
+def test_halfcheetah_report_counts_the_steps_on_its_back_from_the_checkpoints_buffer(tmp_path):
+    import csv
+    import math
+
+    import torch
+    from tensordict import TensorDict
+
+    from torchrl_aui.training import save_checkpoint
+    from torchrl_aui.training.checkpoint import td_to_plain
+
+    bench = _load_benchmark("halfcheetah")
+    run = tmp_path / "seed0"
+    run.mkdir()
+    with open(run / "metrics.csv", "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=["iteration", "episode_reward", "replan_rate", "plan_flops", "plan_time",
+                                               "train_time", "episode_time", "wall_time", "steps", "replans",
+                                               "gate_time", "iteration_time"])
+        writer.writeheader()
+        for i in range(3):
+            writer.writerow({"iteration": i, "episode_reward": 10.0 * i, "replan_rate": 0.5, "plan_flops": 1.0,
+                             "plan_time": 1.0, "train_time": 1.0, "episode_time": 1.0, "wall_time": 1.0 + i,
+                             "steps": 4, "replans": 2, "gate_time": 0.0, "iteration_time": 1.0})
+    obs = torch.zeros(8, 18)  # two episodes in the buffer: upright, then flipped from its third step on
+    obs[6:, 2] = math.pi
+    save_checkpoint(run / "checkpoint.pt", {"buffer": td_to_plain(TensorDict({"observation": obs}, batch_size=[8]))})
+    table = bench.main(["--runs", str(tmp_path), "--out", str(tmp_path / "report")])
+    rows = list(csv.DictReader(open(tmp_path / "report" / "learning.csv")))
+    assert [(r["upside_down"], r["flip_step"]) for r in rows] == [("0.0", "-1"), ("0.5", "2"), ("", "")]
+    assert table.splitlines()[-1].endswith("|  |")  # episode 2 is past the buffer, so no count of the seed
+
+
 def test_refresh_frontier_compares_graded_settings_with_nskip_at_equal_flops(checkpoint, tmp_path, monkeypatch):
     import csv
 

@@ -17,6 +17,7 @@ __all__ = [
     "halfcheetah_preproc",
     "halfcheetah_postproc",
     "halfcheetah_targ_proc",
+    "upside_down",
     "HALFCHEETAH",
 ]
 
@@ -40,6 +41,22 @@ def halfcheetah_postproc(obs: torch.Tensor, pred: torch.Tensor) -> torch.Tensor:
 def halfcheetah_targ_proc(obs: torch.Tensor, next_obs: torch.Tensor) -> torch.Tensor:
     """``[next[0], next[1:] - obs[1:]]``, the inverse of :func:`halfcheetah_postproc`."""
     return torch.cat([next_obs[..., :1], next_obs[..., 1:] - obs[..., 1:]], dim=-1)
+
+
+def upside_down(obs: torch.Tensor) -> torch.Tensor:
+    """Whether the cheetah lies on its back: ``cos(rooty) < 0``, the torso turned more than 90 degrees.
+
+    A planner can learn to flip the cheetah and push itself along on its back, a local optimum of PETS' reward
+    (docs/results/halfcheetah.md, "On its back").
+
+    Examples:
+        >>> import math
+        >>> obs = torch.zeros(3, 18)
+        >>> obs[1, 2], obs[2, 2] = math.pi, 2 * math.pi + 0.1
+        >>> upside_down(obs).tolist()
+        [False, True, False]
+    """
+    return obs[..., 2].cos() < 0
 
 
 class PetsHalfCheetahEnv(PetsMujocoEnv):
