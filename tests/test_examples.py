@@ -331,6 +331,39 @@ def test_halfcheetah_report_counts_the_steps_on_its_back_from_the_checkpoints_bu
     assert table.splitlines()[-1].endswith("|  |")  # episode 2 is past the buffer, so no count of the seed
 
 
+def test_halfcheetah_true_model_steps_exactly_like_the_env_and_plans_with_it(tmp_path):
+    import csv
+
+    import numpy as np
+
+    from torchrl_aui.tasks.halfcheetah import PetsHalfCheetahEnv
+
+    bench = _load_benchmark("halfcheetah_true_model")
+    env = PetsHalfCheetahEnv()
+    obs, _ = env.reset(seed=3)
+    truth = bench.TrueDynamics()
+    actions = np.array([[0.4, -0.2, 0.9, -1.0, 0.1, 0.5], [1.5, 0.0, 0.0, 0.0, 0.0, 0.0]])
+    predicted = truth.step(np.stack([obs, obs]), actions)
+    for i, action in enumerate(actions):
+        env.reset(seed=3)
+        real, *_ = env.step(np.clip(action, -1.0, 1.0))
+        np.testing.assert_allclose(predicted[i], real, rtol=0, atol=1e-9)
+    out = tmp_path / "true.csv"
+    rows = bench.main(["--set", "population=8", "elites=2", "iterations=1", "plan_horizon=3", "--seeds", "0",
+                       "--steps", "4", "--out", str(out)])
+    assert rows[0]["steps"] == 4 and rows[0]["overrides"] == "population=8 elites=2 iterations=1 plan_horizon=3"
+    assert rows[0]["model"] == "true dynamics"
+
+    from torchrl_aui.training import train
+
+    train("pets_halfcheetah", "icem_clamp", episodes=1, seed=0, out_dir=tmp_path / "run", progress=False, logger=None,
+          task_horizon=20, population=8, elites=2, iterations=1, particles=5, epochs=1, hidden=16)
+    learned = bench.main(["--checkpoint", str(tmp_path / "run" / "checkpoint.pt"), "--set", "plan_horizon=3",
+                          "--seeds", "0", "--steps", "4", "--out", str(out)])
+    assert learned[0]["preset"] == "checkpoint" and learned[0]["reward"] != rows[0]["reward"]
+    assert [r["model"] == "true dynamics" for r in csv.DictReader(open(out))] == [True, False]
+
+
 def test_refresh_frontier_compares_graded_settings_with_nskip_at_equal_flops(checkpoint, tmp_path, monkeypatch):
     import csv
 
