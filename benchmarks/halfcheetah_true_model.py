@@ -99,7 +99,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--preset", default="icem_clamp", help="a pets_halfcheetah preset (its planner sizes)")
     p.add_argument("--checkpoint", default=None, help="plan with this checkpoint's model (and preset) instead")
-    p.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="planner fields to replace")
+    p.add_argument("--set", dest="sets", nargs="*", default=[], metavar="KEY=VALUE", help="planner fields to replace")
     p.add_argument("--seeds", nargs="+", type=int, default=[30000, 30001, 30002])
     p.add_argument("--steps", type=int, default=300)
     p.add_argument("--out", default=None, help="CSV to append the rows to (default: print only)")
@@ -109,7 +109,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv=None) -> list[dict]:
     args = build_parser().parse_args(argv)
     torch.set_num_threads(1)
-    overrides = parse_overrides(args.set)
+    overrides = parse_overrides(args.sets)
     rows = []
     for seed in args.seeds:
         rows.append(episode(args.preset, overrides, seed, args.steps, args.checkpoint))
