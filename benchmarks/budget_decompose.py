@@ -10,7 +10,10 @@
 
 Each folder ``<model>_seed<k>`` of ``--runs`` holds Experiment I episodes of
 the model that the online run ``<model>`` of seed ``k`` trained (its last
-checkpoint), under several controllers, on the same test seeds. Two paired
+checkpoint), under several controllers, on the same test seeds; a folder
+``<model>_ep<N>_seed<k>`` holds those of the run's model after ``N``
+planner episodes (a kept ``checkpoint_ep<N>.pt``), paired with the other
+models of the same ``N``. Two paired
 differences separate the two causes of an online gap between a gate and
 N-Skip at the same rate:
 
@@ -38,7 +41,7 @@ from scipy import stats
 from torchrl_aui.io import read_jsonl
 from torchrl_aui.viz.tables import markdown_table
 
-FOLDER = re.compile(r"^(?P<model>.+)_seed(?P<seed>\d+)$")
+FOLDER = re.compile(r"^(?P<model>.+?)(?:_ep(?P<stage>\d+))?_seed(?P<seed>\d+)$")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -51,7 +54,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def load(root: Path) -> dict:
-    """``{(model, controller): {(train seed, test seed): (reward, rate)}}``."""
+    """``{(model, controller): {(train seed, stage, test seed): (reward, rate)}}``; stage ``None`` for a last model."""
     out: dict = defaultdict(dict)
     for folder in sorted(p for p in root.iterdir() if p.is_dir()):
         match = FOLDER.match(folder.name)
@@ -59,7 +62,7 @@ def load(root: Path) -> dict:
         if match is None or not path.exists():
             continue
         for e in read_jsonl(path):
-            key = (int(match["seed"]), int(e["seed"]))
+            key = (int(match["seed"]), None if match["stage"] is None else int(match["stage"]), int(e["seed"]))
             out[match["model"], e["label"]][key] = (float(e["reward"]), e["replans"] / e["steps"])
     return dict(out)
 

@@ -165,3 +165,48 @@ def test_budget_decompose_splits_a_gap_into_model_and_decisions(tmp_path):
     assert by["decisions", "SPREAD model"]["diff"] == pytest.approx(-3.0)
     assert by["decisions", "NSKIP4 model"]["ci_low"] == pytest.approx(-3.0)  # no spread: a zero-width interval
     assert (tmp_path / "out" / "table.md").read_text().startswith("Mean reward")
+
+
+def test_budget_stages_splits_each_online_gap_into_model_decisions_and_online(tmp_path, monkeypatch):
+    import csv
+    import json
+
+    from conftest import ROOT, load_script
+
+    monkeypatch.syspath_prepend(str(ROOT / "benchmarks"))  # as when the script runs from its folder
+    bench = load_script("benchmarks", "budget_stages")
+    # offline: N-Skip 100 on its own model, 95 on the gate's (model -5), the gate 97 there (decisions +2);
+    # online: N-Skip 101, the gate 90 (gap -11), so the online part is (90 - 97) - (101 - 100) = -8
+    offline = {("NSKIP4", "NSKIP4"): 100.0, ("FSA", "NSKIP4"): 95.0, ("FSA", "FSA@0.2"): 97.0}
+    for k in (0, 1):
+        for stage in (8, 10):
+            for (model, label), reward in offline.items():
+                folder = tmp_path / "offline" / f"{model}_ep{stage}_seed{k}"
+                folder.mkdir(parents=True, exist_ok=True)
+                with open(folder / "episodes.jsonl", "a") as f:
+                    for s in (0, 1, 2):
+                        f.write(json.dumps({"label": label, "seed": s, "reward": reward + k + (s - 1),
+                                            "replans": 40, "steps": 200}) + "\n")
+    fields = ["iteration", "episode_reward", "replan_rate", "plan_flops", "plan_time", "train_time", "episode_time",
+              "wall_time", "steps", "replans", "gate_time", "iteration_time"]
+    for name, reward in (("gate", 90.0), ("nskip", 101.0)):
+        (tmp_path / name / "seed0").mkdir(parents=True)
+        (tmp_path / name / "seed1").mkdir()
+        for k in (0, 1):
+            with open(tmp_path / name / f"seed{k}" / "metrics.csv", "w", newline="") as f:
+                writer = csv.DictWriter(f, fieldnames=fields)
+                writer.writeheader()
+                for i in range(12):
+                    writer.writerow({**dict.fromkeys(fields, 0), "iteration": i, "steps": 200,
+                                     "episode_reward": reward + k if i in (8, 10) else -1.0})
+    rows = bench.main(["--offline", str(tmp_path / "offline"), "--gate-online", str(tmp_path / "gate"),
+                       "--nskip-online", str(tmp_path / "nskip"), "--gate-label", "FSA@0.2",
+                       "--out", str(tmp_path / "out")])
+    assert [(r["seed"], r["stage"]) for r in rows] == [(0, 8), (0, 10), (1, 8), (1, 10)]
+    for r in rows:
+        assert (r["online gap"], r["model"], r["decisions"], r["online"]) == pytest.approx((-11, -5, 2, -8))
+    table = (tmp_path / "out" / "table.md").read_text()
+    assert "| all | 4 | -11.0 [-11.0, -11.0] | -5.0 [-5.0, -5.0] | +2.0 [+2.0, +2.0] | -8.0 [-8.0, -8.0] |" in table
+    with pytest.raises(SystemExit, match="no \\(seed, stage\\)"):
+        bench.main(["--offline", str(tmp_path / "offline"), "--gate-online", str(tmp_path / "nskip"),
+                    "--nskip-online", str(tmp_path / "nskip"), "--gate-label", "other"])

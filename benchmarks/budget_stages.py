@@ -1,0 +1,150 @@
+"""Where an online gap between a budgeted gate and N-Skip lies, stage by stage: the model, the decisions, or online.
+
+    torchrl-aui train --task pets_cartpole --preset cpu --episodes 15 --gates "fsa:max_age=10,budget=0.2" \\
+        --seeds 0 1 2 3 4 --out runs/fsa_gap --keep-checkpoints 8 10 12 14
+    torchrl-aui train --task pets_cartpole --preset cpu --episodes 15 --gates nskip:n=4 \\
+        --seeds 0 1 2 3 4 --out runs/fsa_gap_nskip --keep-checkpoints 8 10 12 14
+    # for every seed k and stage N: Experiment I on runs/fsa_gap/seed<k>/checkpoint_ep<N>.pt with
+    # nskip:n=4 and the gate into runs/fsa_gap_offline/FSA_ep<N>_seed<k>, and on the N-Skip run's
+    # checkpoint with nskip:n=4 into runs/fsa_gap_offline/NSKIP4_ep<N>_seed<k>
+    python benchmarks/budget_stages.py --offline runs/fsa_gap_offline --gate-online runs/fsa_gap \\
+        --nskip-online runs/fsa_gap_nskip --gate-model FSA --gate-label "FSA,max_age=10@0.2" \\
+        --out docs/results/budget_online/cartpole_stages
+
+The model kept after ``N`` planner episodes (``checkpoint_ep<N>.pt``) is the
+one that played online episode ``N``. For each training seed ``k`` and stage
+``N`` the online gap splits exactly into three parts (offline values are
+means over the Experiment I test seeds):
+
+* *model*: offline N-Skip on the gate run's model − offline N-Skip on the
+  N-Skip run's model;
+* *decisions*: offline gate − offline N-Skip, both on the gate run's model;
+* *online*: what is left, ``[online gate − offline gate] − [online N-Skip −
+  offline N-Skip on its own model]``: what playing online does differently
+  from Experiment I on the same model (a budget's reference comes from the
+  last episode, played with the model before; the start state differs).
+
+Writes ``table.md`` and ``table.csv``: each part per stage and over all
+stages, with Student's t 95 % intervals over the (seed, stage) pairs and,
+wider, over the seeds' means.
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import math
+from pathlib import Path
+
+import numpy as np
+from scipy import stats
+
+from budget_decompose import load  # benchmarks/budget_decompose.py: a script beside this one
+from torchrl_aui.experiments import read_metrics
+from torchrl_aui.viz.tables import markdown_table
+
+PARTS = ("online gap", "model", "decisions", "online")
+
+
+def online_rewards(root: Path) -> dict[tuple[int, int], float]:
+    """``{(seed, episode): reward}`` of every ``seed<k>/metrics.csv`` under ``root``."""
+    return {(int(path.parent.name.removeprefix("seed")), int(row["iteration"])): float(row["episode_reward"])
+            for path in sorted(root.glob("seed*/metrics.csv")) for row in read_metrics(path)}
+
+
+def offline_means(cell: dict) -> dict[tuple[int, int], float]:
+    """``{(seed, stage): mean reward over the test seeds}`` of one (model, controller) cell of :func:`load`."""
+    grouped: dict = {}
+    for (seed, stage, _), (reward, _rate) in cell.items():
+        grouped.setdefault((seed, stage), []).append(reward)
+    return {key: float(np.mean(v)) for key, v in grouped.items()}
+
+
+def parts(data: dict, gate_online: dict, nskip_online: dict, gate_model: str, nskip_model: str, gate_label: str,
+          nskip_label: str) -> list[dict]:
+    """One row per (seed, stage) found in every source: the online gap and its three parts."""
+    gate_gate = offline_means(data.get((gate_model, gate_label), {}))
+    gate_nskip = offline_means(data.get((gate_model, nskip_label), {}))
+    nskip_nskip = offline_means(data.get((nskip_model, nskip_label), {}))
+    rows = []
+    for key in sorted(set(gate_gate) & set(gate_nskip) & set(nskip_nskip)):
+        if key not in gate_online or key not in nskip_online:
+            continue
+        gap = gate_online[key] - nskip_online[key]
+        model = gate_nskip[key] - nskip_nskip[key]
+        decisions = gate_gate[key] - gate_nskip[key]
+        rows.append({"seed": key[0], "stage": key[1], "online gap": gap, "model": model, "decisions": decisions,
+                     "online": gap - model - decisions})
+    return rows
+
+
+def interval(values) -> tuple[float, float, float]:
+    """``(mean, low, high)``: Student's t 95 % interval of the mean."""
+    d = np.asarray(values, dtype=float)
+    if len(d) < 2:
+        return (float(d.mean()) if len(d) else math.nan), math.nan, math.nan
+    half = float(stats.t.ppf(0.975, len(d) - 1) * d.std(ddof=1) / math.sqrt(len(d)))
+    return float(d.mean()), float(d.mean()) - half, float(d.mean()) + half
+
+
+def summary(rows: list[dict]) -> list[dict]:
+    """Each part per stage, then over all stages (pairs and seeds' means)."""
+    out = []
+    stages = sorted({r["stage"] for r in rows})
+    for stage in [*stages, "all"]:
+        chosen = [r for r in rows if stage == "all" or r["stage"] == stage]
+        line = {"stage": stage, "pairs": len(chosen)}
+        for part in PARTS:
+            line[part] = interval([r[part] for r in chosen])
+            if stage == "all":
+                seeds = sorted({r["seed"] for r in chosen})
+                line[part + " (seeds)"] = interval([np.mean([r[part] for r in chosen if r["seed"] == k])
+                                                    for k in seeds])
+        out.append(line)
+    return out
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The command-line flags."""
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--offline", required=True, help="folder of <model>_ep<N>_seed<k> Experiment I folders")
+    p.add_argument("--gate-online", required=True, help="the gate's online runs (seed<k>/metrics.csv)")
+    p.add_argument("--nskip-online", required=True, help="N-Skip's online runs")
+    p.add_argument("--gate-model", default="FSA", help="the gate run's model name in --offline")
+    p.add_argument("--nskip-model", default="NSKIP4", help="the N-Skip run's model name in --offline")
+    p.add_argument("--gate-label", required=True, help="the gate's label in the Experiment I episodes")
+    p.add_argument("--nskip-label", default="NSKIP4", help="N-Skip's label in the Experiment I episodes")
+    p.add_argument("--out", default=None, help="where table.md and table.csv go (default: print only)")
+    return p
+
+
+def main(argv=None) -> list[dict]:
+    args = build_parser().parse_args(argv)
+    rows = parts(load(Path(args.offline)), online_rewards(Path(args.gate_online)),
+                 online_rewards(Path(args.nskip_online)), args.gate_model, args.nskip_model, args.gate_label,
+                 args.nskip_label)
+    if not rows:
+        raise SystemExit(f"no (seed, stage) with every part: check {args.offline} and the online runs")
+    lines = summary(rows)
+
+    def cell(v):
+        return f"{v[0]:+.1f} [{v[1]:+.1f}, {v[2]:+.1f}]"
+
+    text = markdown_table(["stage", "pairs", *PARTS], [[s["stage"], s["pairs"], *(cell(s[p]) for p in PARTS)]
+                                                        for s in lines])
+    everything = lines[-1]
+    text += "\n\nOver the seeds' means (all stages): " + ", ".join(
+        f"{p} {cell(everything[p + ' (seeds)'])}" for p in PARTS) + "\n"
+    print(text, end="")
+    if args.out:
+        out = Path(args.out)
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "table.md").write_text(text)
+        with open(out / "table.csv", "w", newline="") as f:
+            writer = csv.DictWriter(f, fieldnames=["seed", "stage", *PARTS])
+            writer.writeheader()
+            writer.writerows(rows)
+    return rows
+
+
+if __name__ == "__main__":
+    main()
