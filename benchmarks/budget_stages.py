@@ -26,7 +26,9 @@ means over the Experiment I test seeds):
 
 Writes ``table.md`` and ``table.csv``: each part per stage and over all
 stages, with Student's t 95 % intervals over the (seed, stage) pairs and,
-wider, over the seeds' means.
+wider, over the seeds' means; beside them the gate's replanning rate before
+step ``--split`` online and offline on the same models (where the online
+runs' ``decisions.jsonl`` and the episodes' ``replanned`` marks are there).
 """
 from __future__ import annotations
 
@@ -38,17 +40,39 @@ from pathlib import Path
 import numpy as np
 from scipy import stats
 
-from budget_decompose import load  # benchmarks/budget_decompose.py: a script beside this one
+from budget_decompose import FOLDER, load  # benchmarks/budget_decompose.py: a script beside this one
 from torchrl_aui.experiments import read_metrics
+from torchrl_aui.io import read_jsonl
 from torchrl_aui.viz.tables import markdown_table
 
 PARTS = ("online gap", "model", "decisions", "online")
+EARLY = ("online early rate", "offline early rate")
 
 
 def online_rewards(root: Path) -> dict[tuple[int, int], float]:
     """``{(seed, episode): reward}`` of every ``seed<k>/metrics.csv`` under ``root``."""
     return {(int(path.parent.name.removeprefix("seed")), int(row["iteration"])): float(row["episode_reward"])
             for path in sorted(root.glob("seed*/metrics.csv")) for row in read_metrics(path)}
+
+
+def online_early(root: Path, split: int) -> dict[tuple[int, int], float]:
+    """``{(seed, episode): replanning rate before step split}`` from every ``seed<k>/decisions.jsonl``."""
+    return {(int(path.parent.name.removeprefix("seed")), int(r["iteration"])): r["replanned"][:split].count("1") / split
+            for path in sorted(root.glob("seed*/decisions.jsonl")) for r in read_jsonl(path)}
+
+
+def offline_early(root: Path, model: str, label: str, split: int) -> dict[tuple[int, int], float]:
+    """``{(seed, stage): mean replanning rate before step split}`` of ``label``'s episodes on ``model``'s models."""
+    out = {}
+    for folder in sorted(p for p in root.iterdir() if p.is_dir()):
+        match = FOLDER.match(folder.name)
+        if match is None or match["model"] != model or match["stage"] is None:
+            continue
+        marks = [e["replanned"] for e in read_jsonl(folder / "episodes.jsonl") if e["label"] == label]
+        if marks:
+            out[int(match["seed"]), int(match["stage"])] = float(np.mean([m[:split].count("1") / split
+                                                                          for m in marks]))
+    return out
 
 
 def offline_means(cell: dict) -> dict[tuple[int, int], float]:
@@ -87,12 +111,15 @@ def interval(values) -> tuple[float, float, float]:
 
 
 def summary(rows: list[dict]) -> list[dict]:
-    """Each part per stage, then over all stages (pairs and seeds' means)."""
+    """Each part per stage, then over all stages (pairs and seeds' means), with the mean early rates."""
     out = []
     stages = sorted({r["stage"] for r in rows})
     for stage in [*stages, "all"]:
         chosen = [r for r in rows if stage == "all" or r["stage"] == stage]
         line = {"stage": stage, "pairs": len(chosen)}
+        for side in EARLY:
+            known = [r[side] for r in chosen if side in r]
+            line[side] = float(np.mean(known)) if known else math.nan
         for part in PARTS:
             line[part] = interval([r[part] for r in chosen])
             if stage == "all":
@@ -113,6 +140,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--nskip-model", default="NSKIP4", help="the N-Skip run's model name in --offline")
     p.add_argument("--gate-label", required=True, help="the gate's label in the Experiment I episodes")
     p.add_argument("--nskip-label", default="NSKIP4", help="N-Skip's label in the Experiment I episodes")
+    p.add_argument("--split", type=int, default=30, help="the early rates count the steps before this one")
     p.add_argument("--out", default=None, help="where table.md and table.csv go (default: print only)")
     return p
 
@@ -124,13 +152,20 @@ def main(argv=None) -> list[dict]:
                  args.nskip_label)
     if not rows:
         raise SystemExit(f"no (seed, stage) with every part: check {args.offline} and the online runs")
+    early = {"online early rate": online_early(Path(args.gate_online), args.split),
+             "offline early rate": offline_early(Path(args.offline), args.gate_model, args.gate_label, args.split)}
+    for r in rows:
+        for side, rates in early.items():
+            if (r["seed"], r["stage"]) in rates:
+                r[side] = rates[r["seed"], r["stage"]]
     lines = summary(rows)
 
     def cell(v):
         return f"{v[0]:+.1f} [{v[1]:+.1f}, {v[2]:+.1f}]"
 
-    text = markdown_table(["stage", "pairs", *PARTS], [[s["stage"], s["pairs"], *(cell(s[p]) for p in PARTS)]
-                                                        for s in lines])
+    text = markdown_table(["stage", "pairs", *PARTS, *(f"gate's {side} (steps < {args.split})" for side in EARLY)],
+                          [[s["stage"], s["pairs"], *(cell(s[p]) for p in PARTS),
+                            *("" if math.isnan(s[side]) else f"{s[side]:.2f}" for side in EARLY)] for s in lines])
     everything = lines[-1]
     text += "\n\nOver the seeds' means (all stages): " + ", ".join(
         f"{p} {cell(everything[p + ' (seeds)'])}" for p in PARTS) + "\n"
@@ -140,7 +175,7 @@ def main(argv=None) -> list[dict]:
         out.mkdir(parents=True, exist_ok=True)
         (out / "table.md").write_text(text)
         with open(out / "table.csv", "w", newline="") as f:
-            writer = csv.DictWriter(f, fieldnames=["seed", "stage", *PARTS])
+            writer = csv.DictWriter(f, fieldnames=["seed", "stage", *PARTS, *EARLY])
             writer.writeheader()
             writer.writerows(rows)
     return rows

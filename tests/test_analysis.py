@@ -186,7 +186,8 @@ def test_budget_stages_splits_each_online_gap_into_model_decisions_and_online(tm
                 with open(folder / "episodes.jsonl", "a") as f:
                     for s in (0, 1, 2):
                         f.write(json.dumps({"label": label, "seed": s, "reward": reward + k + (s - 1),
-                                            "replans": 40, "steps": 200}) + "\n")
+                                            "replans": 40, "steps": 200,
+                                            "replanned": "1" * (15 + 3 * (s - 1)) + "0" * 185}) + "\n")
     fields = ["iteration", "episode_reward", "replan_rate", "plan_flops", "plan_time", "train_time", "episode_time",
               "wall_time", "steps", "replans", "gate_time", "iteration_time"]
     for name, reward in (("gate", 90.0), ("nskip", 101.0)):
@@ -199,14 +200,18 @@ def test_budget_stages_splits_each_online_gap_into_model_decisions_and_online(tm
                 for i in range(12):
                     writer.writerow({**dict.fromkeys(fields, 0), "iteration": i, "steps": 200,
                                      "episode_reward": reward + k if i in (8, 10) else -1.0})
+            (tmp_path / name / f"seed{k}" / "decisions.jsonl").write_text("".join(
+                json.dumps({"iteration": i, "replanned": "1" * 6 + "0" * 194}) + "\n" for i in range(12)))
     rows = bench.main(["--offline", str(tmp_path / "offline"), "--gate-online", str(tmp_path / "gate"),
                        "--nskip-online", str(tmp_path / "nskip"), "--gate-label", "FSA@0.2",
                        "--out", str(tmp_path / "out")])
     assert [(r["seed"], r["stage"]) for r in rows] == [(0, 8), (0, 10), (1, 8), (1, 10)]
     for r in rows:
         assert (r["online gap"], r["model"], r["decisions"], r["online"]) == pytest.approx((-11, -5, 2, -8))
+    assert (rows[0]["online early rate"], rows[0]["offline early rate"]) == pytest.approx((0.2, 0.5))
     table = (tmp_path / "out" / "table.md").read_text()
-    assert "| all | 4 | -11.0 [-11.0, -11.0] | -5.0 [-5.0, -5.0] | +2.0 [+2.0, +2.0] | -8.0 [-8.0, -8.0] |" in table
+    assert ("| all | 4 | -11.0 [-11.0, -11.0] | -5.0 [-5.0, -5.0] | +2.0 [+2.0, +2.0] | -8.0 [-8.0, -8.0] "
+            "| 0.20 | 0.50 |") in table
     with pytest.raises(SystemExit, match="no \\(seed, stage\\)"):
         bench.main(["--offline", str(tmp_path / "offline"), "--gate-online", str(tmp_path / "nskip"),
                     "--nskip-online", str(tmp_path / "nskip"), "--gate-label", "other"])
