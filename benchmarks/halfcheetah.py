@@ -35,7 +35,7 @@ COLUMNS = ("seed", "iteration", "episode_reward", "replan_rate", "plan_flops", "
 
 
 def read_runs(runs: Path) -> dict[int, list[dict]]:
-    """``{seed: metrics rows}`` of every ``seed<k>`` run under ``runs``, with the posture where a checkpoint is there."""
+    """``{seed: metrics rows}`` of every ``seed<k>`` run under ``runs``, with the posture where it has a checkpoint."""
     curves = {}
     for path in sorted(runs.glob("seed*/metrics.csv")):
         rows = read_metrics(path)

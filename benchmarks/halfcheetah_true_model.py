@@ -71,7 +71,7 @@ class TrueDynamics:
 
 
 def episode(preset_name: str, overrides: dict, seed: int, steps: int, checkpoint: str | None = None) -> dict:
-    """One real episode of the planner replanning at every step, with :class:`TrueDynamics` or the checkpoint's model."""
+    """One real episode of the planner replanning at every step, with :class:`TrueDynamics` or a checkpoint's model."""
     task = get_task("pets_halfcheetah")
     if checkpoint is None:
         preset = task.preset(preset_name).replace(**overrides)
@@ -87,8 +87,9 @@ def episode(preset_name: str, overrides: dict, seed: int, steps: int, checkpoint
     start = time.perf_counter()
     td = env.rollout(steps, policy=policy)
     back = upside_down(td["next", "observation"])
-    return {"model": checkpoint or "true dynamics", "preset": preset_name, "overrides": " ".join(f"{k}={v}" for k, v in overrides.items()) or "none",
-            "seed": seed, "steps": int(td.shape[0]), "reward": float(td["next", "reward"].sum()),
+    changes = " ".join(f"{k}={v}" for k, v in overrides.items()) or "none"
+    return {"model": checkpoint or "true dynamics", "preset": preset_name, "overrides": changes, "seed": seed,
+            "steps": int(td.shape[0]), "reward": float(td["next", "reward"].sum()),
             "upside_down": float(back.float().mean()),
             "flip_step": int(back.nonzero()[0, 0]) if bool(back.any()) else -1,
             "seconds": time.perf_counter() - start}
