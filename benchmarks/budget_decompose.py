@@ -30,14 +30,13 @@ from __future__ import annotations
 
 import argparse
 import csv
-import math
 import re
 from collections import defaultdict
 from pathlib import Path
 
 import numpy as np
-from scipy import stats
 
+from torchrl_aui.analysis import mean_interval
 from torchrl_aui.io import read_jsonl
 from torchrl_aui.viz.tables import markdown_table
 
@@ -54,7 +53,11 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def load(root: Path) -> dict:
-    """``{(model, controller): {(train seed, stage, test seed): (reward, rate)}}``; stage ``None`` for a last model."""
+    """``{(model, controller): {(train seed, stage, test seed): (reward, rate, replanned)}}``.
+
+    The stage is ``None`` for a last model; ``replanned`` is the episode's per-step marks (``None`` if not
+    recorded).
+    """
     out: dict = defaultdict(dict)
     for folder in sorted(p for p in root.iterdir() if p.is_dir()):
         match = FOLDER.match(folder.name)
@@ -63,18 +66,14 @@ def load(root: Path) -> dict:
             continue
         for e in read_jsonl(path):
             key = (int(match["seed"]), None if match["stage"] is None else int(match["stage"]), int(e["seed"]))
-            out[match["model"], e["label"]][key] = (float(e["reward"]), e["replans"] / e["steps"])
+            out[match["model"], e["label"]][key] = (float(e["reward"]), e["replans"] / e["steps"], e.get("replanned"))
     return dict(out)
 
 
 def paired(a: dict, b: dict) -> tuple[int, float, float, float]:
     """``(pairs, mean, low, high)`` of ``a - b`` over their common keys (rewards only)."""
     keys = sorted(set(a) & set(b))
-    d = np.array([a[k][0] - b[k][0] for k in keys])
-    if len(d) < 2:
-        return len(d), float(d.mean()) if len(d) else math.nan, math.nan, math.nan
-    half = float(stats.t.ppf(0.975, len(d) - 1) * d.std(ddof=1) / math.sqrt(len(d)))
-    return len(d), float(d.mean()), float(d.mean()) - half, float(d.mean()) + half
+    return (len(keys), *mean_interval([a[k][0] - b[k][0] for k in keys]))
 
 
 def tables(data: dict, reference: str, controller: str) -> tuple[list[dict], list[dict]]:

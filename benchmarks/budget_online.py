@@ -41,14 +41,13 @@ from __future__ import annotations
 import argparse
 import csv
 import json
-import math
 import re
 import shutil
 from pathlib import Path
 
 import numpy as np
 
-from torchrl_aui.analysis import paired_episodes, relative_reward
+from torchrl_aui.analysis import mean_interval, paired_episodes, relative_reward
 from torchrl_aui.io import provenance
 
 COLUMNS = ("task", "method", "target_rate", "seeds", "replan_rate", "rate_err_max", "reward_ratio", "diff_vs_nskip",
@@ -95,16 +94,6 @@ def read_methods(roots: list[Path]) -> tuple[dict[str, dict[int, dict]], dict[st
     return methods, folders
 
 
-def _seed_interval(values: list[float]) -> tuple[float, float]:
-    from scipy import stats
-
-    if len(values) < 2:
-        return math.nan, math.nan
-    mean, sd = float(np.mean(values)), float(np.std(values, ddof=1))
-    half = float(stats.t.ppf(0.975, len(values) - 1)) * sd / math.sqrt(len(values))
-    return mean - half, mean + half
-
-
 def row_of(task: str, label: str, runs: dict[int, dict], methods: dict, episodes: int, burn_in: int,
            split: int) -> dict:
     target = target_of(label)
@@ -140,7 +129,7 @@ def row_of(task: str, label: str, runs: dict[int, dict], methods: dict, episodes
                                    for k in range(first, episodes + 1)])) for s in seeds if s in other]
         out.update(diff_vs_nskip=paired["diff_mean"], diff_ci_low=paired["diff_ci_low"],
                    diff_ci_high=paired["diff_ci_high"])
-        out["seed_ci_low"], out["seed_ci_high"] = _seed_interval(per_seed)
+        _, out["seed_ci_low"], out["seed_ci_high"] = mean_interval(per_seed)
     return out
 
 

@@ -38,57 +38,51 @@ import math
 from pathlib import Path
 
 import numpy as np
-from scipy import stats
 
-from budget_decompose import FOLDER, load  # benchmarks/budget_decompose.py: a script beside this one
-from torchrl_aui.experiments import read_metrics
-from torchrl_aui.io import read_jsonl
+from budget_decompose import load  # benchmarks/budget_decompose.py and budget_online.py: scripts beside this one
+from budget_online import read_method
+from torchrl_aui.analysis import mean_interval
 from torchrl_aui.viz.tables import markdown_table
 
 PARTS = ("online gap", "model", "decisions", "online")
 EARLY = ("online early rate", "offline early rate")
 
 
-def online_rewards(root: Path) -> dict[tuple[int, int], float]:
-    """``{(seed, episode): reward}`` of every ``seed<k>/metrics.csv`` under ``root``."""
-    return {(int(path.parent.name.removeprefix("seed")), int(row["iteration"])): float(row["episode_reward"])
-            for path in sorted(root.glob("seed*/metrics.csv")) for row in read_metrics(path)}
+def early_rate(marks: str, split: int) -> float:
+    """The share of replanned steps before step ``split`` in per-step ``"0"``/``"1"`` marks."""
+    return marks[:split].count("1") / split
 
 
-def online_early(root: Path, split: int) -> dict[tuple[int, int], float]:
-    """``{(seed, episode): replanning rate before step split}`` from every ``seed<k>/decisions.jsonl``."""
-    return {(int(path.parent.name.removeprefix("seed")), int(r["iteration"])): r["replanned"][:split].count("1") / split
-            for path in sorted(root.glob("seed*/decisions.jsonl")) for r in read_jsonl(path)}
+def online(root: Path, split: int) -> tuple[dict, dict]:
+    """``({(seed, episode): reward}, {(seed, episode): rate before step split})`` of one method's online runs."""
+    runs = read_method(root)
+    rewards = {(seed, int(row["iteration"])): row["episode_reward"]
+               for seed, run in runs.items() for row in run["rows"]}
+    early = {(seed, it): early_rate(marks, split)
+             for seed, run in runs.items() for it, marks in run["replanned"].items()}
+    return rewards, early
 
 
-def offline_early(root: Path, model: str, label: str, split: int) -> dict[tuple[int, int], float]:
-    """``{(seed, stage): mean replanning rate before step split}`` of ``label``'s episodes on ``model``'s models."""
-    out = {}
-    for folder in sorted(p for p in root.iterdir() if p.is_dir()):
-        match = FOLDER.match(folder.name)
-        if match is None or match["model"] != model or match["stage"] is None:
-            continue
-        marks = [e["replanned"] for e in read_jsonl(folder / "episodes.jsonl") if e["label"] == label]
-        if marks:
-            out[int(match["seed"]), int(match["stage"])] = float(np.mean([m[:split].count("1") / split
-                                                                          for m in marks]))
-    return out
-
-
-def offline_means(cell: dict) -> dict[tuple[int, int], float]:
-    """``{(seed, stage): mean reward over the test seeds}`` of one (model, controller) cell of :func:`load`."""
-    grouped: dict = {}
-    for (seed, stage, _), (reward, _rate) in cell.items():
-        grouped.setdefault((seed, stage), []).append(reward)
-    return {key: float(np.mean(v)) for key, v in grouped.items()}
+def offline_means(cell: dict, split: int) -> tuple[dict, dict]:
+    """``({(seed, stage): mean reward}, {(seed, stage): mean rate before step split})`` over the test seeds of one
+    (model, controller) cell of ``budget_decompose.load`` (rates where the episodes recorded their marks)."""
+    rewards: dict = {}
+    early: dict = {}
+    for (seed, stage, _), (reward, _rate, marks) in cell.items():
+        rewards.setdefault((seed, stage), []).append(reward)
+        if marks is not None:
+            early.setdefault((seed, stage), []).append(early_rate(marks, split))
+    return ({key: float(np.mean(v)) for key, v in rewards.items()},
+            {key: float(np.mean(v)) for key, v in early.items()})
 
 
 def parts(data: dict, gate_online: dict, nskip_online: dict, gate_model: str, nskip_model: str, gate_label: str,
-          nskip_label: str) -> list[dict]:
-    """One row per (seed, stage) found in every source: the online gap and its three parts."""
-    gate_gate = offline_means(data.get((gate_model, gate_label), {}))
-    gate_nskip = offline_means(data.get((gate_model, nskip_label), {}))
-    nskip_nskip = offline_means(data.get((nskip_model, nskip_label), {}))
+          nskip_label: str, gate_early: dict | None = None, split: int = 30) -> list[dict]:
+    """One row per (seed, stage) found in every source: the online gap, its three parts and, where known, the gate's
+    rate before step ``split`` online (``gate_early``) and offline."""
+    gate_gate, offline_early = offline_means(data.get((gate_model, gate_label), {}), split)
+    gate_nskip, _ = offline_means(data.get((gate_model, nskip_label), {}), split)
+    nskip_nskip, _ = offline_means(data.get((nskip_model, nskip_label), {}), split)
     rows = []
     for key in sorted(set(gate_gate) & set(gate_nskip) & set(nskip_nskip)):
         if key not in gate_online or key not in nskip_online:
@@ -96,18 +90,13 @@ def parts(data: dict, gate_online: dict, nskip_online: dict, gate_model: str, ns
         gap = gate_online[key] - nskip_online[key]
         model = gate_nskip[key] - nskip_nskip[key]
         decisions = gate_gate[key] - gate_nskip[key]
-        rows.append({"seed": key[0], "stage": key[1], "online gap": gap, "model": model, "decisions": decisions,
-                     "online": gap - model - decisions})
+        row = {"seed": key[0], "stage": key[1], "online gap": gap, "model": model, "decisions": decisions,
+               "online": gap - model - decisions}
+        for side, rates in zip(EARLY, (gate_early or {}, offline_early)):
+            if key in rates:
+                row[side] = rates[key]
+        rows.append(row)
     return rows
-
-
-def interval(values) -> tuple[float, float, float]:
-    """``(mean, low, high)``: Student's t 95 % interval of the mean."""
-    d = np.asarray(values, dtype=float)
-    if len(d) < 2:
-        return (float(d.mean()) if len(d) else math.nan), math.nan, math.nan
-    half = float(stats.t.ppf(0.975, len(d) - 1) * d.std(ddof=1) / math.sqrt(len(d)))
-    return float(d.mean()), float(d.mean()) - half, float(d.mean()) + half
 
 
 def summary(rows: list[dict]) -> list[dict]:
@@ -121,11 +110,11 @@ def summary(rows: list[dict]) -> list[dict]:
             known = [r[side] for r in chosen if side in r]
             line[side] = float(np.mean(known)) if known else math.nan
         for part in PARTS:
-            line[part] = interval([r[part] for r in chosen])
+            line[part] = mean_interval([r[part] for r in chosen])
             if stage == "all":
                 seeds = sorted({r["seed"] for r in chosen})
-                line[part + " (seeds)"] = interval([np.mean([r[part] for r in chosen if r["seed"] == k])
-                                                    for k in seeds])
+                line[part + " (seeds)"] = mean_interval([np.mean([r[part] for r in chosen if r["seed"] == k])
+                                                         for k in seeds])
         out.append(line)
     return out
 
@@ -147,17 +136,12 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv=None) -> list[dict]:
     args = build_parser().parse_args(argv)
-    rows = parts(load(Path(args.offline)), online_rewards(Path(args.gate_online)),
-                 online_rewards(Path(args.nskip_online)), args.gate_model, args.nskip_model, args.gate_label,
-                 args.nskip_label)
+    gate_online, gate_early = online(Path(args.gate_online), args.split)
+    nskip_online, _ = online(Path(args.nskip_online), args.split)
+    rows = parts(load(Path(args.offline)), gate_online, nskip_online, args.gate_model, args.nskip_model,
+                 args.gate_label, args.nskip_label, gate_early, args.split)
     if not rows:
         raise SystemExit(f"no (seed, stage) with every part: check {args.offline} and the online runs")
-    early = {"online early rate": online_early(Path(args.gate_online), args.split),
-             "offline early rate": offline_early(Path(args.offline), args.gate_model, args.gate_label, args.split)}
-    for r in rows:
-        for side, rates in early.items():
-            if (r["seed"], r["stage"]) in rates:
-                r[side] = rates[r["seed"], r["stage"]]
     lines = summary(rows)
 
     def cell(v):

@@ -30,11 +30,10 @@ import numpy as np
 import torch
 from mujoco import rollout
 
+from torchrl_aui.experiments.diagnostics import pets_episode
 from torchrl_aui.experiments.options import parse_overrides
-from torchrl_aui.factory import make_model, make_planner
-from torchrl_aui.gated import GatedPlanner
-from torchrl_aui.gates import NSkip
-from torchrl_aui.tasks import get_task, make_env
+from torchrl_aui.factory import make_model
+from torchrl_aui.tasks import get_task
 from torchrl_aui.tasks.halfcheetah import PetsHalfCheetahEnv, upside_down
 from torchrl_aui.training import load_pretrained
 
@@ -80,12 +79,8 @@ def episode(preset_name: str, overrides: dict, seed: int, steps: int, checkpoint
     else:
         task, preset, model, _ = load_pretrained(checkpoint)
         preset, preset_name = preset.replace(**overrides), "checkpoint"
-    policy = GatedPlanner(make_planner(task, model, preset), NSkip(0))
-    env = policy.prepare_env(make_env(task))
-    env.set_seed(seed)
-    torch.manual_seed(seed)
     start = time.perf_counter()
-    td = env.rollout(steps, policy=policy)
+    td = pets_episode(task, model, preset, seed, steps)
     back = upside_down(td["next", "observation"])
     changes = " ".join(f"{k}={v}" for k, v in overrides.items()) or "none"
     return {"model": checkpoint or "true dynamics", "preset": preset_name, "overrides": changes, "seed": seed,

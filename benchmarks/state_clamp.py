@@ -22,10 +22,8 @@ from pathlib import Path
 
 import torch
 
-from torchrl_aui.factory import make_model, make_planner
-from torchrl_aui.gated import GatedPlanner
-from torchrl_aui.gates import NSkip
-from torchrl_aui.tasks import make_env
+from torchrl_aui.experiments.diagnostics import pets_episode
+from torchrl_aui.factory import make_model
 from torchrl_aui.training import load_pretrained
 
 FIELDS = ("margin", "seed", "steps", "reward", "outside", "seconds")
@@ -63,12 +61,8 @@ def episode(loaded: tuple, margin: float | None, seed: int, steps: int) -> dict:
         return loc, logvar.exp()
 
     model.predict = counted
-    policy = GatedPlanner(make_planner(task, model, "cpu"), NSkip(0))
-    env = policy.prepare_env(make_env(task))
-    env.set_seed(seed)
-    torch.manual_seed(seed)
     start = time.perf_counter()
-    td = env.rollout(steps, policy=policy)
+    td = pets_episode(task, model, "cpu", seed, steps)
     return {"margin": "none" if margin is None else margin, "seed": seed, "steps": steps,
             "reward": float(td["next", "reward"].sum()), "outside": counts["outside"] / max(counts["all"], 1),
             "seconds": time.perf_counter() - start}

@@ -15,7 +15,8 @@ import torch
 from . import keys as K
 
 __all__ = ["EXP1_COLUMNS", "EXP2_COLUMNS", "exp1_row", "exp2_row", "skip_runs", "step_marks", "prediction_errors",
-           "MissingRunsError", "interpolate_reward", "paired_vs_nskip", "paired_episodes", "relative_reward"]
+           "MissingRunsError", "interpolate_reward", "mean_interval", "paired_vs_nskip", "paired_episodes",
+           "relative_reward"]
 
 EXP1_COLUMNS = ("Rw", "RwSTD", "Rc", "RcSTD", "RcPer", "i mean", "i STD", "RwMin", "RwMax", "wall [s]")
 EXP2_COLUMNS = ("Rw", "RwSTD", "RcPer@Max", "EpN@Max", "RelEp#@Max", "RelPlan@Max", "RcPer", "plan time [s]", "wall [s]")
@@ -214,8 +215,6 @@ def paired_vs_nskip(method: Sequence[Mapping], nskip: Sequence[Mapping], *, conf
         >>> out["replan_rate"], out["nskip_reward_mean"], out["diff_mean"]
         (0.225, 165.0, 5.0)
     """
-    from scipy import stats
-
     if not method:
         raise ValueError("paired_vs_nskip needs at least one episode of the method")
     rate = float(np.mean([e["replans"] / e["steps"] for e in method]))
@@ -229,11 +228,7 @@ def paired_vs_nskip(method: Sequence[Mapping], nskip: Sequence[Mapping], *, conf
     base = np.array([interpolate_reward(curves[e["seed"]], rate) for e in method])
     diff = rewards - base
     n = len(diff)
-    mean = float(diff.mean())
-    if n > 1 and np.isfinite(diff).all():
-        half = float(stats.t.ppf(0.5 + confidence / 2, n - 1) * diff.std(ddof=1) / math.sqrt(n))
-    else:
-        half = math.nan
+    mean, low, high = mean_interval(diff, confidence)
     all_rates = sorted({round(r, 6) for c in curves.values() for r, _ in c})
     below = max((r for r in all_rates if r <= rate + 1e-9), default=math.nan)
     above = min((r for r in all_rates if r >= rate - 1e-9), default=math.nan)
@@ -241,9 +236,32 @@ def paired_vs_nskip(method: Sequence[Mapping], nskip: Sequence[Mapping], *, conf
         "seeds": n, "replan_rate": rate,
         "reward_mean": float(rewards.mean()), "reward_std": float(rewards.std()),
         "nskip_reward_mean": float(base.mean()), "diff_mean": mean,
-        "diff_ci_low": mean - half, "diff_ci_high": mean + half, "diffs": diff.tolist(),
+        "diff_ci_low": low, "diff_ci_high": high, "diffs": diff.tolist(),
         "nskip_between": (below, above),
     }
+
+
+def mean_interval(values, confidence: float = 0.95) -> tuple[float, float, float]:
+    """``(mean, low, high)``: the mean of ``values`` and its Student's t interval.
+
+    The bounds are NaN with fewer than two values or a value that is not
+    finite; the mean is NaN without values.
+
+    Examples:
+        >>> tuple(round(x, 3) for x in mean_interval([1.0, 2.0, 3.0]))
+        (2.0, -0.484, 4.484)
+        >>> mean_interval([5.0])
+        (5.0, nan, nan)
+    """
+    from scipy import stats
+
+    d = np.asarray(values, dtype=float).reshape(-1)
+    n = len(d)
+    mean = float(d.mean()) if n else math.nan
+    if n < 2 or not np.isfinite(d).all():
+        return mean, math.nan, math.nan
+    half = float(stats.t.ppf(0.5 + confidence / 2, n - 1) * d.std(ddof=1) / math.sqrt(n))
+    return mean, mean - half, mean + half
 
 
 def paired_episodes(runs: Mapping[int, Sequence[Mapping]], baseline: Mapping[int, Sequence[Mapping]], *,
@@ -271,8 +289,6 @@ def paired_episodes(runs: Mapping[int, Sequence[Mapping]], baseline: Mapping[int
         >>> out["pairs"], out["reward_mean"], out["diff_mean"]
         (2, 8.0, 1.5)
     """
-    from scipy import stats
-
     if first < 1:
         raise ValueError(f"first must be a planner episode (>= 1), got {first}")
     diffs, rewards = [], []
@@ -284,9 +300,7 @@ def paired_episodes(runs: Mapping[int, Sequence[Mapping]], baseline: Mapping[int
     n = len(diffs)
     if not n:
         raise MissingRunsError(f"no episode pairs from episode {first} on")
-    diff = np.asarray(diffs, dtype=float)
-    mean = float(diff.mean())
-    half = float(stats.t.ppf(0.5 + confidence / 2, n - 1) * diff.std(ddof=1) / math.sqrt(n)) if n > 1 else math.nan
+    mean, low, high = mean_interval(diffs, confidence)
     return {"pairs": n, "reward_mean": float(np.mean(rewards)), "diff_mean": mean,
-            "diff_ci_low": mean - half, "diff_ci_high": mean + half}
+            "diff_ci_low": low, "diff_ci_high": high}
 

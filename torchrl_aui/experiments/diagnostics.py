@@ -4,14 +4,37 @@ from __future__ import annotations
 from typing import Callable, Mapping
 
 import torch
+from tensordict import TensorDictBase
 
 from ..factory import make_planner
 from ..gated import GatedPlanner
 from ..gates import NSkip
 from ..planners import imagine
-from ..tasks import Task, make_env
+from ..tasks import Preset, Task, make_env
 
-__all__ = ["collect_pets_episodes", "open_loop_error"]
+__all__ = ["pets_episode", "collect_pets_episodes", "open_loop_error"]
+
+
+def pets_episode(task: Task, model, preset: Preset | str, seed: int, steps: int | None = None) -> TensorDictBase:
+    """One real episode of PETS (replanning every step) with ``model``, env and torch seeded with ``seed``.
+
+    ``preset`` (or the task's preset of that name) gives the planner's sizes
+    and, unless ``steps`` is given, the episode's length.
+
+    Examples:
+        >>> from torchrl_aui.factory import make_model
+        >>> from torchrl_aui.tasks import get_task
+        >>> task = get_task("pets_cartpole")
+        >>> preset = task.preset("cpu").replace(population=8, elites=2, iterations=1, particles=5, hidden=8)
+        >>> pets_episode(task, make_model(task, preset), preset, seed=0, steps=3)["next", "reward"].shape
+        torch.Size([3, 1])
+    """
+    preset = task.preset(preset) if isinstance(preset, str) else preset
+    policy = GatedPlanner(make_planner(task, model, preset), NSkip(0))
+    env = policy.prepare_env(make_env(task))
+    env.set_seed(seed)
+    torch.manual_seed(seed)
+    return env.rollout(preset.task_horizon if steps is None else steps, policy=policy)
 
 
 def collect_pets_episodes(task: Task, model, preset, episodes: int, *, seed0: int = 30_000,
@@ -20,13 +43,9 @@ def collect_pets_episodes(task: Task, model, preset, episodes: int, *, seed0: in
 
     Returns ``{"observation", "action", "next_observation"}``, each ``[episodes, T, .]``.
     """
-    policy = GatedPlanner(make_planner(task, model, preset), NSkip(0))
     obs, act, nxt = [], [], []
     for k in range(episodes):
-        env = policy.prepare_env(make_env(task))
-        env.set_seed(seed0 + k)
-        torch.manual_seed(seed0 + k)
-        td = env.rollout(preset.task_horizon, policy=policy)
+        td = pets_episode(task, model, preset, seed0 + k)
         obs.append(td["observation"])
         act.append(td["action"])
         nxt.append(td["next", "observation"])
