@@ -215,3 +215,29 @@ def test_budget_stages_splits_each_online_gap_into_model_decisions_and_online(tm
     with pytest.raises(SystemExit, match="no \\(seed, stage\\)"):
         bench.main(["--offline", str(tmp_path / "offline"), "--gate-online", str(tmp_path / "nskip"),
                     "--nskip-online", str(tmp_path / "nskip"), "--gate-label", "other"])
+
+
+def test_plan_age_bins_steps_and_rewards_by_the_age_of_the_plan_acted_on(tmp_path):
+    bench = load_script("benchmarks", "plan_age")
+    # N-Skip(1): ages 0,1,0,1...; the gate keeps its first plan 6 steps, then replans every step
+    records = [{"label": "NSKIP1", "seed": 0, "reward": 8.0, "steps": 8, "replans": 4, "replanned": "10101010",
+                "rewards": [1.0] * 8},
+               {"label": "GATE", "seed": 0, "reward": 5.0, "steps": 8, "replans": 3, "replanned": "10000011",
+                "rewards": [1.0, 1.0, 1.0, 0.5, 0.5, 0.0, 0.5, 0.5]},
+               {"label": "GATE", "seed": 1, "reward": 8.0, "steps": 8, "replans": 8, "replanned": "1" * 8,
+                "rewards": [1.0] * 8}]
+    (tmp_path / "episodes.jsonl").write_text("".join(json.dumps(r) + "\n" for r in records))
+    rows = bench.main(["--episodes", str(tmp_path / "episodes.jsonl"), "--bins", "0", "2", "4",
+                       "--out", str(tmp_path / "out"), "--labels", "GATE", "NSKIP1"])
+    gate, nskip = rows
+    assert (gate["label"], gate["seeds"], gate["longest"]) == ("GATE", 2, 6)
+    assert gate["replan_rate"] == pytest.approx(11 / 16) and gate["episode_reward"] == pytest.approx(6.5)
+    # the gate's ages: 0,1,2,3,4,5,0,0 and eight 0s -> bins 0-1: 12 steps, 2-3: 2, >= 4: 2
+    assert (gate["share_0"], gate["share_2"], gate["share_4"]) == (12 / 16, 2 / 16, 2 / 16)
+    assert gate["reward_2"] == pytest.approx(0.75) and gate["reward_4"] == pytest.approx(0.25)
+    assert nskip["share_0"] == 1.0 and nskip["longest"] == 2 and math.isnan(nskip["reward_4"])
+    table = (tmp_path / "out" / "table.md").read_text().splitlines()
+    assert table[0].startswith("| method | seeds | rate |") and "age >= 4" in table[0] and table[2].startswith("| GATE |")
+    assert (tmp_path / "out" / "plan_age.png").stat().st_size > 0
+    with pytest.raises(SystemExit, match="no episodes with per-step marks"):
+        bench.main(["--episodes", str(tmp_path / "episodes.jsonl"), "--out", str(tmp_path / "o"), "--labels", "X"])
