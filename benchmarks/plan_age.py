@@ -25,6 +25,8 @@ import csv
 from collections import defaultdict
 from pathlib import Path
 
+import matplotlib
+
 from torchrl_aui.analysis import skip_runs
 from torchrl_aui.io import read_jsonl
 from torchrl_aui.viz.style import new_figure, save_figure
@@ -92,10 +94,11 @@ def plot(rows: list[dict], path: Path, min_steps: int) -> Path:
     """Reward per step and share of steps against plan age, ages seen at least ``min_steps`` times."""
     fig = new_figure((11, 4))
     left, right = fig.subplots(1, 2)
-    for row in rows:
+    colors = matplotlib.colormaps["tab20"].colors
+    for i, row in enumerate(rows):
         ages = [a for a, (_, n) in row["by_age"].items() if n >= min_steps]
         total = sum(n for _, n in row["by_age"].values())
-        style = dict(ls="--") if row["label"].startswith(("NSKIP", "Baseline")) else {}
+        style = dict(ls="--" if row["label"].startswith(("NSKIP", "Baseline")) else "-", color=colors[i % len(colors)])
         left.plot(ages, [row["by_age"][a][0] for a in ages], marker=".", label=row["label"], **style)
         right.plot(ages, [row["by_age"][a][1] / total for a in ages], marker=".", label=row["label"], **style)
     left.set_xlabel("age of the plan acted on [steps since it was made]")
