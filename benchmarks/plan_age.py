@@ -22,12 +22,13 @@ from __future__ import annotations
 
 import argparse
 import csv
+import math
 from collections import defaultdict
 from pathlib import Path
 
 import matplotlib
 
-from torchrl_aui.analysis import skip_runs
+from torchrl_aui.experiments.exp1 import plan_ages
 from torchrl_aui.io import read_jsonl
 from torchrl_aui.viz.style import new_figure, save_figure
 from torchrl_aui.viz.tables import markdown_table
@@ -37,17 +38,13 @@ BINS = (0, 2, 4, 8)
 
 
 def acting_ages(replanned: str) -> list[int]:
-    """The age of the plan each step acts on: 0 on a replanning step, one more on every kept step.
+    """The age of the plan each step acts on: 0 on a replanning step, else the age of the kept plan it judged.
 
     Examples:
         >>> acting_ages("1001010")
         [0, 1, 2, 0, 1, 0, 1]
     """
-    ages, age = [], -1
-    for flag in replanned:
-        age = 0 if flag == "1" or age < 0 else age + 1
-        ages.append(age)
-    return ages
+    return [0 if flag == "1" else age for flag, age in zip(replanned, plan_ages(replanned))]
 
 
 def by_method(records: list[dict], bins=BINS) -> list[dict]:
@@ -57,29 +54,30 @@ def by_method(records: list[dict], bins=BINS) -> list[dict]:
     for r in records:
         if not r.get("replanned") or not r.get("rewards"):
             continue
-        row = rows.setdefault(r["label"], {"label": r["label"], "seeds": set(), "episodes": [], "steps": 0,
-                                           "replans": 0, "longest": 0, "count": defaultdict(int),
-                                           "reward": defaultdict(float), "by_age": defaultdict(list)})
+        row = rows.setdefault(r["label"], {"seeds": set(), "episodes": [], "steps": 0, "replans": 0,
+                                           "by_age": defaultdict(lambda: [0.0, 0])})
         row["seeds"].add(r["seed"])
         row["episodes"].append(r["reward"])
         row["steps"] += r["steps"]
         row["replans"] += r["replans"]
-        row["longest"] = max(row["longest"], 1 + max(skip_runs([c == "1" for c in r["replanned"]])))
         for age, reward in zip(acting_ages(r["replanned"]), r["rewards"]):
-            b = max(e for e in edges if e <= age)
-            row["count"][b] += 1
-            row["reward"][b] += reward
-            row["by_age"][age].append(reward)
+            row["by_age"][age][0] += reward
+            row["by_age"][age][1] += 1
     out = []
-    for row in rows.values():
-        total = sum(row["count"].values())
+    for label, row in rows.items():
+        sums = dict(sorted(row["by_age"].items()))
+        totals, counts = dict.fromkeys(edges, 0.0), dict.fromkeys(edges, 0)
+        for age, (total, n) in sums.items():
+            b = max(e for e in edges if e <= age)
+            totals[b] += total
+            counts[b] += n
+        steps = sum(counts.values())
         out.append({
-            "label": row["label"], "seeds": len(row["seeds"]), "replan_rate": row["replans"] / row["steps"],
-            "episode_reward": sum(row["episodes"]) / len(row["episodes"]), "longest": row["longest"],
-            **{f"share_{b}": row["count"][b] / total for b in edges},
-            **{f"reward_{b}": row["reward"][b] / row["count"][b] if row["count"][b] else float("nan")
-               for b in edges},
-            "by_age": {a: (sum(v) / len(v), len(v)) for a, v in sorted(row["by_age"].items())},
+            "label": label, "seeds": len(row["seeds"]), "replan_rate": row["replans"] / row["steps"],
+            "episode_reward": sum(row["episodes"]) / len(row["episodes"]), "longest": 1 + max(sums),
+            **{f"share_{b}": counts[b] / steps for b in edges},
+            **{f"reward_{b}": totals[b] / counts[b] if counts[b] else float("nan") for b in edges},
+            "by_age": {age: (total / n, n) for age, (total, n) in sums.items()},
         })
     return out
 
@@ -143,7 +141,7 @@ def main(argv=None) -> list[dict]:
               *(f"steps at age {n}" for n in names), *(f"reward per step, age {n}" for n in names)]
     lines = [[r["label"], r["seeds"], f"{r['replan_rate']:.3f}", f"{r['episode_reward']:.1f}", r["longest"],
               *(f"{r[f'share_{b}']:.2f}" for b in edges),
-              *("" if r[f"reward_{b}"] != r[f"reward_{b}"] else f"{r[f'reward_{b}']:.3f}" for b in edges)]
+              *("" if math.isnan(r[f"reward_{b}"]) else f"{r[f'reward_{b}']:.3f}" for b in edges)]
              for r in rows]
     (out / "table.md").write_text(markdown_table(header, lines) + "\n")
     with open(out / "table.csv", "w", newline="") as f:
