@@ -28,7 +28,11 @@ task's rows of ``--csv``:
 * ``flops_ratio``, ``wall_ratio``: planning FLOPs (planner and gate) and
   wall time of the whole run, over PETS';
 * ``early_rate``, ``late_rate``: the rate before and from step ``--split``
-  after the burn-in.
+  after the burn-in;
+* ``headroom``, ``headroom_ci_low``, ``headroom_ci_high``, on N-Skip's rows:
+  PETS' paired mean difference from this N-Skip over the second half, with
+  its 95 % interval: what a gate at that rate wins if it plays as well as
+  PETS, beside which ``diff_vs_nskip`` and its interval can be read.
 
 Writes ``table.md``, ``budget_online.png`` (rate and reward by episode) and
 ``provenance.json`` (this machine's CPU and package versions) to ``--out``;
@@ -52,7 +56,7 @@ from torchrl_aui.io import provenance
 
 COLUMNS = ("task", "method", "target_rate", "seeds", "replan_rate", "rate_err_max", "reward_ratio", "diff_vs_nskip",
            "diff_ci_low", "diff_ci_high", "flops_ratio", "seed_ci_low", "seed_ci_high", "wall_ratio", "early_rate",
-           "late_rate", "best_reward")
+           "late_rate", "best_reward", "headroom", "headroom_ci_low", "headroom_ci_high")
 _BUDGET = re.compile(r"@(\d*\.?\d+)")
 
 
@@ -118,12 +122,17 @@ def row_of(task: str, label: str, runs: dict[int, dict], methods: dict, episodes
     out["early_rate"] = (float(np.mean([e.count("1") / len(e) for e, _ in early_late])) if early_late else "")
     out["late_rate"] = (float(np.mean([x.count("1") / len(x) for _, x in early_late])) if early_late else "")
     nskip = None if target is None or target >= 1.0 else f"NSKIP{round(1 / target) - 1}"
-    for key in ("diff_vs_nskip", "diff_ci_low", "diff_ci_high", "seed_ci_low", "seed_ci_high"):
+    for key in ("diff_vs_nskip", "diff_ci_low", "diff_ci_high", "seed_ci_low", "seed_ci_high", "headroom",
+                "headroom_ci_low", "headroom_ci_high"):
         out[key] = ""
+    first = episodes // 2 + 1
+    if re.fullmatch(r"NSKIP\d+", label):
+        headroom = paired_episodes(base_rows, rows, first=first)
+        out.update(headroom=headroom["diff_mean"], headroom_ci_low=headroom["diff_ci_low"],
+                   headroom_ci_high=headroom["diff_ci_high"])
     if nskip in methods and "@" in label:
         other = {s: methods[nskip][s]["rows"][: episodes + 1] for s in seeds
                  if s in methods[nskip] and len(methods[nskip][s]["rows"]) > episodes}
-        first = episodes // 2 + 1
         paired = paired_episodes({s: rows[s] for s in other}, other, first=first)
         per_seed = [float(np.mean([rows[s][k]["episode_reward"] - other[s][k]["episode_reward"]
                                    for k in range(first, episodes + 1)])) for s in seeds if s in other]
@@ -146,6 +155,12 @@ def markdown(rows: list[dict], episodes: int, split: int) -> str:
         lines.append(f"| {r['method']} | {fmt(r['target_rate'], 'g')} | {r['seeds']} | {r['replan_rate']:.3f} | "
                      f"{fmt(r['rate_err_max'], '.3f')} | {r['reward_ratio']:.3f} | {diff} | {seeds} | "
                      f"{r['flops_ratio']:.3f} | {r['wall_ratio']:.3f} | {phases} |")
+    headroom = [r for r in rows if r.get("headroom", "") != ""]
+    if headroom:
+        lines += ["", f"PETS above N-Skip, episodes {episodes // 2 + 1}-{episodes} (what a gate at that rate wins "
+                  "if it plays as PETS does):", "", "| N-Skip | rate | PETS − N-Skip [95 % CI] |", "|---|---|---|"]
+        lines += [f"| {r['method']} | {r['target_rate']:g} | {r['headroom']:+.2f} [{r['headroom_ci_low']:+.2f}, "
+                  f"{r['headroom_ci_high']:+.2f}] |" for r in headroom]
     return "\n".join(lines) + "\n"
 
 
@@ -229,11 +244,13 @@ def main(argv=None) -> list[dict]:
         kept = []
         if path.exists():
             with open(path) as f:
-                kept = [r for r in csv.DictReader(f) if r["task"] != args.task]
+                kept = list(csv.DictReader(f))
+        tasks = list(dict.fromkeys([r["task"] for r in kept] + [args.task]))
         with open(path, "w", newline="") as f:
             writer = csv.DictWriter(f, fieldnames=list(COLUMNS))
             writer.writeheader()
-            writer.writerows(kept + rows)
+            for task in tasks:
+                writer.writerows(rows if task == args.task else [r for r in kept if r["task"] == task])
     print((out / "table.md").read_text(), end="")
     return rows
 

@@ -246,7 +246,7 @@ def test_budget_online_compares_budgets_with_nskip_and_pets(tmp_path, capsys):
     run_exp2("test_point1d", gates, [0, 1], episodes=4, out=tmp_path / "runs")
     bench = _load_benchmark("budget_online")
     path = tmp_path / "budget_online.csv"
-    path.write_text("task,method\nother_task,KEPT\n")
+    path.write_text("task,method\nother_task,KEPT\ntest_point1d,OLD\nlast_task,LAST\n")
     rows = bench.main(["--runs", str(tmp_path / "runs"), "--task", "test_point1d", "--out", str(tmp_path / "out"),
                        "--csv", str(path), "--burn-in", "1", "--split", "10", "--keep-runs"])
     by = {r["method"]: r for r in rows}
@@ -257,14 +257,19 @@ def test_budget_online_compares_budgets_with_nskip_and_pets(tmp_path, capsys):
     assert budget["target_rate"] == 0.34 and 0 <= budget["rate_err_max"] <= 0.66
     assert budget["diff_ci_low"] <= budget["diff_vs_nskip"] <= budget["diff_ci_high"]  # paired with NSKIP2
     assert 0 <= budget["early_rate"] <= 1 and 0 <= budget["late_rate"] <= 1
+    nskip = by["NSKIP2"]
+    assert nskip["headroom_ci_low"] <= nskip["headroom"] <= nskip["headroom_ci_high"]
+    assert budget["headroom"] == "" and by["Baseline"]["headroom"] == ""
     written = list(csv.DictReader(open(path)))
-    assert [r["method"] for r in written] == ["KEPT", "Baseline", "NSKIP2", "SPREAD@0.34,min_scores=3"]
+    assert [r["method"] for r in written] == ["KEPT", "Baseline", "NSKIP2", "SPREAD@0.34,min_scores=3", "LAST"]
     assert list(written[1]) == list(bench.COLUMNS)
     assert (tmp_path / "out" / "budget_online.png").stat().st_size > 0
     assert json.loads((tmp_path / "out" / "provenance.json").read_text())["packages"]["torch"]
     kept = tmp_path / "out" / "runs" / "NSKIP2" / "seed1"
     assert (kept / "metrics.csv").exists() and (kept / "decisions.jsonl").exists()
-    assert "| SPREAD@0.34,min_scores=3 | 0.34 | 2 |" in capsys.readouterr().out
+    printed = capsys.readouterr().out
+    assert "| SPREAD@0.34,min_scores=3 | 0.34 | 2 |" in printed
+    assert f"| NSKIP2 | 0.333333 | {nskip['headroom']:+.2f} [" in printed
     rates = _load_benchmark("budget_rates")
     runs = str(tmp_path / "runs")
     figure = rates.main(["--out", str(tmp_path / "rates.png"), "--panel", "tiny", f"{runs}:SPREAD@0.34,min_scores=3",
