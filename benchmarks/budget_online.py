@@ -8,7 +8,8 @@
 
 ``--runs`` takes one or more folders of Experiment II runs (``<label>/seed<k>/metrics.csv``;
 ``decisions.jsonl`` beside it, for the rate before and after ``--split``). A
-method found in several folders is read from the first. Every method is
+method's seeds may lie in several folders (more seeds run later, elsewhere);
+a seed found in several is read from the first. Every method is
 compared with PETS (``Baseline``), and a budget ``<GATE>@<rate>`` with
 N-Skip at that rate (``NSKIP<1/rate - 1>``) over the second half of the
 planner episodes, paired by seed and episode (both meet the same start state
@@ -72,7 +73,7 @@ def target_of(label: str) -> float | None:
 
 
 def read_method(folder: Path) -> dict[int, dict]:
-    """``{seed: {"rows": metrics rows, "replanned": per-iteration strings}}`` of one method's folder."""
+    """``{seed: {"rows": metrics rows, "replanned": per-iteration strings, "path": the run}}`` of a method's folder."""
     out = {}
     for run in sorted(folder.glob("seed*")):
         path = run / "metrics.csv"
@@ -83,19 +84,18 @@ def read_method(folder: Path) -> dict[int, dict]:
         decisions = run / "decisions.jsonl"
         replanned = ({json.loads(line)["iteration"]: json.loads(line)["replanned"]
                       for line in decisions.read_text().splitlines()} if decisions.exists() else {})
-        out[int(run.name[4:])] = {"rows": rows, "replanned": replanned}
+        out[int(run.name[4:])] = {"rows": rows, "replanned": replanned, "path": run}
     return out
 
 
-def read_methods(roots: list[Path]) -> tuple[dict[str, dict[int, dict]], dict[str, Path]]:
-    """Every method's runs by label, and the folder each was read from."""
+def read_methods(roots: list[Path]) -> dict[str, dict[int, dict]]:
+    """Every method's runs by label and seed, each seed from the first of ``roots`` that has it."""
     methods: dict[str, dict[int, dict]] = {}
-    folders: dict[str, Path] = {}
     for root in roots:
         for folder in sorted(p for p in root.iterdir() if p.is_dir()):
-            if folder.name not in methods and any(folder.glob("seed*/metrics.csv")):
-                methods[folder.name], folders[folder.name] = read_method(folder), folder
-    return methods, folders
+            for seed, run in read_method(folder).items():
+                methods.setdefault(folder.name, {}).setdefault(seed, run)
+    return methods
 
 
 def row_of(task: str, label: str, runs: dict[int, dict], methods: dict, episodes: int, burn_in: int,
@@ -213,7 +213,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv=None) -> list[dict]:
     args = build_parser().parse_args(argv)
-    methods, folders = read_methods([Path(r) for r in args.runs])
+    methods = read_methods([Path(r) for r in args.runs])
     if "Baseline" not in methods:
         raise SystemExit(f"no Baseline (PETS) runs in {args.runs}")
     episodes = args.episodes or min(len(m["rows"]) for m in methods["Baseline"].values()) - 1
@@ -229,10 +229,10 @@ def main(argv=None) -> list[dict]:
     (out / "provenance.json").write_text(json.dumps(provenance(), indent=2) + "\n")
     if args.keep_runs:
         for label in dict.fromkeys([*labels, "Baseline"]):
-            for run in sorted(folders[label].glob("seed*")):
+            for record in methods[label].values():
+                run = record["path"]
                 target = out / "runs" / label / run.name
-                finished = len(methods[label].get(int(run.name[4:]), {"rows": []})["rows"]) > episodes
-                if target.resolve() == run.resolve() or not finished:
+                if target.resolve() == run.resolve() or len(record["rows"]) <= episodes:
                     continue
                 target.mkdir(parents=True, exist_ok=True)
                 for name in ("metrics.csv", "decisions.jsonl", "config.json"):
