@@ -270,6 +270,7 @@ def test_budget_online_compares_budgets_with_nskip_and_pets(tmp_path, capsys):
     assert (kept / "metrics.csv").exists() and (kept / "decisions.jsonl").exists()
     printed = capsys.readouterr().out
     assert "| SPREAD@0.34,min_scores=3 | 0.34 | 2 |" in printed
+    assert f"| NSKIP2 | 0.333333 | {nskip['headroom']:+.2f} [" in printed
     more = tmp_path / "more"  # seeds run later elsewhere join the method; a seed in both is read from the first
     for label, seed in (("NSKIP2", "seed1"), ("NSKIP2", "seed0"), ("Baseline", "seed1")):
         shutil.copytree(tmp_path / "runs" / label / seed, more / label / ("seed7" if seed == "seed1" else seed))
@@ -278,7 +279,6 @@ def test_budget_online_compares_budgets_with_nskip_and_pets(tmp_path, capsys):
     assert merged["NSKIP2"][0]["path"] == tmp_path / "runs" / "NSKIP2" / "seed0"
     rewards = lambda run: [r["episode_reward"] for r in run["rows"]]  # noqa: E731
     assert rewards(merged["NSKIP2"][7]) == rewards(merged["NSKIP2"][1])
-    assert f"| NSKIP2 | 0.333333 | {nskip['headroom']:+.2f} [" in printed
     rates = _load_benchmark("budget_rates")
     runs = str(tmp_path / "runs")
     figure = rates.main(["--out", str(tmp_path / "rates.png"), "--panel", "tiny", f"{runs}:SPREAD@0.34,min_scores=3",
