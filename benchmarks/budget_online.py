@@ -9,7 +9,8 @@
 ``--runs`` takes one or more folders of Experiment II runs (``<label>/seed<k>/metrics.csv``;
 ``decisions.jsonl`` beside it, for the rate before and after ``--split``). A
 method's seeds may lie in several folders (more seeds run later, elsewhere);
-a seed found in several is read from the first. Every method is
+a seed found in several is read from the one with the most planner episodes,
+the first of those on a tie. Every method is
 compared with PETS (``Baseline``), and a budget ``<GATE>@<rate>`` with
 N-Skip at that rate (``NSKIP<1/rate - 1>``) over the second half of the
 planner episodes, paired by seed and episode (both meet the same start state
@@ -89,12 +90,16 @@ def read_method(folder: Path) -> dict[int, dict]:
 
 
 def read_methods(roots: list[Path]) -> dict[str, dict[int, dict]]:
-    """Every method's runs by label and seed, each seed from the first of ``roots`` that has it."""
+    """Every method's runs by label and seed, each seed's longest run, the first of ``roots`` on a tie."""
     methods: dict[str, dict[int, dict]] = {}
     for root in roots:
         for folder in sorted(p for p in root.iterdir() if p.is_dir()):
+            runs = methods.setdefault(folder.name, {})
             for seed, run in read_method(folder).items():
-                methods.setdefault(folder.name, {}).setdefault(seed, run)
+                if seed not in runs or len(run["rows"]) > len(runs[seed]["rows"]):
+                    runs[seed] = run
+            if not runs:
+                del methods[folder.name]
     return methods
 
 

@@ -271,12 +271,15 @@ def test_budget_online_compares_budgets_with_nskip_and_pets(tmp_path, capsys):
     printed = capsys.readouterr().out
     assert "| SPREAD@0.34,min_scores=3 | 0.34 | 2 |" in printed
     assert f"| NSKIP2 | 0.333333 | {nskip['headroom']:+.2f} [" in printed
-    more = tmp_path / "more"  # seeds run later elsewhere join the method; a seed in both is read from the first
-    for label, seed in (("NSKIP2", "seed1"), ("NSKIP2", "seed0"), ("Baseline", "seed1")):
+    more = tmp_path / "more"  # seeds run later elsewhere join the method; of a seed in both, the longest run counts
+    for label, seed in (("NSKIP2", "seed1"), ("NSKIP2", "seed0"), ("Baseline", "seed1"), ("Baseline", "seed0")):
         shutil.copytree(tmp_path / "runs" / label / seed, more / label / ("seed7" if seed == "seed1" else seed))
+    cut = tmp_path / "runs" / "Baseline" / "seed0" / "metrics.csv"
+    cut.write_text("".join(cut.read_text().splitlines(keepends=True)[:-1]))  # an unfinished run
     merged = bench.read_methods([tmp_path / "runs", more])
     assert sorted(merged["NSKIP2"]) == [0, 1, 7] and sorted(merged["Baseline"]) == [0, 1, 7]
     assert merged["NSKIP2"][0]["path"] == tmp_path / "runs" / "NSKIP2" / "seed0"
+    assert merged["Baseline"][0]["path"] == more / "Baseline" / "seed0"
     rewards = lambda run: [r["episode_reward"] for r in run["rows"]]  # noqa: E731
     assert rewards(merged["NSKIP2"][7]) == rewards(merged["NSKIP2"][1])
     rates = _load_benchmark("budget_rates")
