@@ -60,6 +60,7 @@ COLUMNS = ("task", "method", "target_rate", "seeds", "replan_rate", "rate_err_ma
            "diff_ci_low", "diff_ci_high", "flops_ratio", "seed_ci_low", "seed_ci_high", "wall_ratio", "early_rate",
            "late_rate", "best_reward", "headroom", "headroom_ci_low", "headroom_ci_high")
 _BUDGET = re.compile(r"@(\d*\.?\d+)")
+_NSKIP = re.compile(r"NSKIP(\d+)")
 
 
 def target_of(label: str) -> float | None:
@@ -69,7 +70,7 @@ def target_of(label: str) -> float | None:
         return float(match.group(1))
     if label == "Baseline":
         return 1.0
-    match = re.fullmatch(r"NSKIP(\d+)", label)
+    match = _NSKIP.fullmatch(label)
     return 1.0 / (int(match.group(1)) + 1) if match else None
 
 
@@ -94,12 +95,10 @@ def read_methods(roots: list[Path]) -> dict[str, dict[int, dict]]:
     methods: dict[str, dict[int, dict]] = {}
     for root in roots:
         for folder in sorted(p for p in root.iterdir() if p.is_dir()):
-            runs = methods.setdefault(folder.name, {})
             for seed, run in read_method(folder).items():
-                if seed not in runs or len(run["rows"]) > len(runs[seed]["rows"]):
-                    runs[seed] = run
-            if not runs:
-                del methods[folder.name]
+                kept = methods.setdefault(folder.name, {}).get(seed)
+                if kept is None or len(run["rows"]) > len(kept["rows"]):
+                    methods[folder.name][seed] = run
     return methods
 
 
@@ -131,7 +130,7 @@ def row_of(task: str, label: str, runs: dict[int, dict], methods: dict, episodes
                 "headroom_ci_low", "headroom_ci_high"):
         out[key] = ""
     first = episodes // 2 + 1
-    if re.fullmatch(r"NSKIP\d+", label):
+    if _NSKIP.fullmatch(label):
         headroom = paired_episodes(base_rows, rows, first=first)
         out.update(headroom=headroom["diff_mean"], headroom_ci_low=headroom["diff_ci_low"],
                    headroom_ci_high=headroom["diff_ci_high"])
@@ -160,7 +159,7 @@ def markdown(rows: list[dict], episodes: int, split: int) -> str:
         lines.append(f"| {r['method']} | {fmt(r['target_rate'], 'g')} | {r['seeds']} | {r['replan_rate']:.3f} | "
                      f"{fmt(r['rate_err_max'], '.3f')} | {r['reward_ratio']:.3f} | {diff} | {seeds} | "
                      f"{r['flops_ratio']:.3f} | {r['wall_ratio']:.3f} | {phases} |")
-    headroom = [r for r in rows if r.get("headroom", "") != ""]
+    headroom = [r for r in rows if r["headroom"] != ""]
     if headroom:
         lines += ["", f"PETS above N-Skip, episodes {episodes // 2 + 1}-{episodes} (what a gate at that rate wins "
                   "if it plays as PETS does):", "", "| N-Skip | rate | PETS − N-Skip [95 % CI] |", "|---|---|---|"]
