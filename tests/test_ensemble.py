@@ -213,6 +213,33 @@ def test_state_margin_rejects_bad_values(margin):
         get_task("pets_cartpole").preset("cpu").replace(state_margin=margin)
 
 
+def test_unclamped_dims_stay_free_of_the_clamp_and_travel_with_the_preset():
+    model = _small(state_margin=0.0, unclamped_dims=(1,))
+    model.fit_state_bounds(torch.tensor([[0.0, 1.0, 2.0, 3.0], [1.0, 2.0, 3.0, 4.0]]))
+    assert model.state_low.tolist() == [0.0, -math.inf, 2.0, 3.0]
+    assert model.state_high.tolist() == [1.0, math.inf, 3.0, 4.0]
+    with torch.no_grad():
+        model.biases[-1][..., : model.obs_dim].fill_(1e3)
+    loc, _ = model.predict(torch.zeros(3, 5, model.obs_dim), torch.zeros(3, 5, model.action_dim))
+    assert bool((loc[..., 1] > 100).all()) and bool((loc[..., [0, 2, 3]] <= 4.0).all())
+    preset = get_task("pets_halfcheetah").preset("icem_clamp").replace(unclamped_dims=2)  # as --set gives it
+    assert preset.unclamped_dims == (2,) and preset == get_task("pets_halfcheetah").preset("icem_clamp_pitch")
+    assert make_model("pets_halfcheetah", preset).unclamped_dims == (2,)
+
+
+@pytest.mark.parametrize("dims, margin, match", [((4,), 0.0, r"\[0, 4\)"), ((-1,), 0.0, r"\[0, 4\)"),
+                                                 ((True,), 0.0, "indices"), ((1,), None, "needs state_margin")])
+def test_unclamped_dims_rejects_bad_values(dims, margin, match):
+    with pytest.raises(ValueError, match=match):
+        _small(state_margin=margin, unclamped_dims=dims)
+
+
+@pytest.mark.parametrize("dims, margin, match", [((-1,), 0.0, "indices"), ((2,), None, "needs state_margin")])
+def test_preset_unclamped_dims_rejects_bad_values(dims, margin, match):
+    with pytest.raises(ValueError, match=match):
+        get_task("pets_cartpole").preset("cpu").replace(state_margin=margin, unclamped_dims=dims)
+
+
 def test_fit_state_bounds_rejects_nonfinite_data():
     model = _small(state_margin=0.0)
     with pytest.raises(ValueError, match="finite"):

@@ -1,6 +1,7 @@
 """The task suite: env specs, reward equality, seeding, kinematics and task-specific physics."""
 from __future__ import annotations
 
+import math
 import re
 from pathlib import Path
 
@@ -204,7 +205,7 @@ def test_halfcheetah_velocity_observation():
     np.testing.assert_array_equal(obs[1:9], env.data.qpos[1:])
 
 
-@pytest.mark.parametrize("name", ["icem_cpu", "icem_clamp"])
+@pytest.mark.parametrize("name", ["icem_cpu", "icem_clamp", "icem_clamp_pitch"])
 def test_halfcheetah_recipe_trains_with_its_collection_budget_and_resumes(tmp_path, name):
     """The CPU recipes of docs/results/halfcheetah.md (a 50 % Spread budget), at a tiny size."""
     from torchrl_aui.training import train
@@ -212,7 +213,7 @@ def test_halfcheetah_recipe_trains_with_its_collection_budget_and_resumes(tmp_pa
     preset = get_task("pets_halfcheetah").preset(name)
     assert (preset.planner, preset.task_horizon, preset.plan_horizon, preset.online_episodes) == ("icem", 1000, 30, 100)
     assert preset == get_task("pets_halfcheetah").preset("icem_cpu").replace(
-        state_margin=0.0 if name == "icem_clamp" else None)
+        state_margin=None if name == "icem_cpu" else 0.0, unclamped_dims=(2,) if name == "icem_clamp_pitch" else ())
     tiny = dict(task_horizon=40, population=8, elites=2, iterations=1, particles=5, epochs=1, hidden=16)
     first = train("pets_halfcheetah", name, episodes=1, seed=0, out_dir=tmp_path, gate="spread:budget=0.5",
                   progress=False, logger=None, **tiny)
@@ -221,8 +222,11 @@ def test_halfcheetah_recipe_trains_with_its_collection_budget_and_resumes(tmp_pa
     assert [r["iteration"] for r in resumed.rows] == [0, 1, 2]
     assert resumed.rows[1]["episode_reward"] == first.rows[1]["episode_reward"]
     assert 0 < resumed.rows[2]["replans"] < 40
-    if name == "icem_clamp":  # the bounds are fitted on the buffer and saved with the model
-        assert bool(torch.isfinite(resumed.model.state_low).all()) and bool((resumed.model.state_low < 0).any())
+    if name != "icem_cpu":  # the bounds are fitted on the buffer and saved with the model, the pitch's left free
+        bounded = [d for d in range(18) if d not in preset.unclamped_dims]
+        assert bool(torch.isfinite(resumed.model.state_low[bounded]).all())
+        assert bool((resumed.model.state_low < 0).any())
+        assert resumed.model.state_low[list(preset.unclamped_dims)].tolist() == [-math.inf] * len(preset.unclamped_dims)
         assert "state_high" in torch.load(tmp_path / "checkpoint.pt", weights_only=False)["model"]
 
 

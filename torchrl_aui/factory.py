@@ -30,6 +30,7 @@ def make_model(task: Task | str, preset: Preset | str = "cpu", *, device=None) -
         targ_proc=task.targ_proc,
         weight_decays=preset.weight_decays,
         state_margin=preset.state_margin,
+        unclamped_dims=preset.unclamped_dims,
         device=device,
     )
 

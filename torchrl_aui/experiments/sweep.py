@@ -61,7 +61,6 @@ import multiprocessing
 import os
 import pickle
 import traceback
-import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Iterable, Iterator, Mapping, Sequence, Union

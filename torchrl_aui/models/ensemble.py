@@ -21,6 +21,15 @@ from ..processing import add_delta, delta_target, identity
 
 __all__ = ["ProbabilisticEnsemble"]
 
+
+def _check_unclamped(dims: Sequence[int], obs_dim: int, margin: float | None) -> tuple[int, ...]:
+    dims = tuple(dims)
+    if any(isinstance(d, bool) or not isinstance(d, numbers.Integral) or not 0 <= d < obs_dim for d in dims):
+        raise ValueError(f"unclamped_dims must be observation indices in [0, {obs_dim}), got {dims!r}")
+    if dims and margin is None:
+        raise ValueError(f"unclamped_dims {dims!r} needs state_margin: without it nothing is clamped")
+    return tuple(int(d) for d in dims)
+
 # MKL's batched sgemm is 2-4x slower on a [in, out] row-major weight with out <= 8
 # (the output layer of small-observation tasks) than on its column-major copy,
 # once there are a few rows; wider layers are faster row-major (1 thread, fp32).
@@ -62,6 +71,10 @@ class ProbabilisticEnsemble(TensorDictModuleBase):
             on both sides, so that a rollout cannot leave the data's range
             and a planner cannot pick actions for the rewards of states that
             do not exist. ``None`` (default): no clamp.
+        unclamped_dims: observation entries the clamp leaves free, e.g. an
+            angle that the model reads as its sine and cosine, whose range in
+            the data is no bound on the states that exist (a torso that has
+            turned 3.7 rad can turn on). Needs ``state_margin``.
         device: where parameters live.
 
     Examples:
@@ -89,6 +102,7 @@ class ProbabilisticEnsemble(TensorDictModuleBase):
         targ_proc: Callable | None = None,
         weight_decays: Sequence[float] | None = None,
         state_margin: float | None = None,
+        unclamped_dims: Sequence[int] = (),
         device: torch.device | str | None = None,
         in_keys: Sequence[NestedKey] = ("observation", "action"),
         out_keys: Sequence[NestedKey] = (("ensemble", "loc"), ("ensemble", "scale")),
@@ -130,6 +144,7 @@ class ProbabilisticEnsemble(TensorDictModuleBase):
         if state_margin is not None and not (isinstance(state_margin, numbers.Real) and 0 <= state_margin < math.inf):
             raise ValueError(f"state_margin must be None or a finite number >= 0, got {state_margin!r}")
         self.state_margin = None if state_margin is None else float(state_margin)
+        self.unclamped_dims = _check_unclamped(unclamped_dims, obs_dim, self.state_margin)
         if self.state_margin is not None:
             self.register_buffer("state_low", torch.full((obs_dim,), -math.inf, device=device))
             self.register_buffer("state_high", torch.full((obs_dim,), math.inf, device=device))
@@ -200,6 +215,9 @@ class ProbabilisticEnsemble(TensorDictModuleBase):
         pad = self.state_margin * (high - low)
         self.state_low.copy_(low - pad)
         self.state_high.copy_(high + pad)
+        free = list(self.unclamped_dims)
+        self.state_low[free] = -math.inf
+        self.state_high[free] = math.inf
 
     def raw(self, features: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Mean and bounded log-variance of the target for ``features [E, N, in_dim]``."""

@@ -97,7 +97,7 @@ register_task(
         action_high=1.0,
         description="gymnasium HalfCheetah-v5, obs [x_velocity, qpos[1:], qvel], 1000 steps, dt 0.05",
         presets={"cpu": _hc.CPU_PRESET, "paper": _hc.PAPER_PRESET, "icem_cpu": _hc.ICEM_CPU_PRESET,
-                 "icem_clamp": _hc.ICEM_CLAMP_PRESET},
+                 "icem_clamp": _hc.ICEM_CLAMP_PRESET, "icem_clamp_pitch": _hc.ICEM_CLAMP_PITCH_PRESET},
     )
 )
 
@@ -375,6 +375,7 @@ register_task(
         action_high=1.0,
         description="dm_control cheetah-run, obs [qpos[1:], qvel], 1000 steps, dt 0.01",
         presets={"cpu": _hc.CPU_PRESET, "paper": _hc.PAPER_PRESET, "icem_cpu": _hc.ICEM_CPU_PRESET,
-                 "icem_clamp": _hc.ICEM_CLAMP_PRESET},
+                 "icem_clamp": _hc.ICEM_CLAMP_PRESET,
+                 "icem_clamp_pitch": _hc.ICEM_CLAMP_PRESET.replace(unclamped_dims=(1,))},  # rooty is obs[1] here
     )
 )

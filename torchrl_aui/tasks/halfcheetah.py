@@ -116,6 +116,11 @@ ICEM_CPU_PRESET = Preset(
 # curve fell").
 ICEM_CLAMP_PRESET = ICEM_CPU_PRESET.replace(state_margin=0.0)
 
+# icem_clamp with the torso's pitch obs[2] left out of the clamp: the model reads it as sin and cos, and a clamp to
+# the pitch seen so far keeps every imagined cheetah from turning further than the real one has (docs/results/
+# halfcheetah.md, "The pitch left free").
+ICEM_CLAMP_PITCH_PRESET = ICEM_CLAMP_PRESET.replace(unclamped_dims=(2,))
+
 HALFCHEETAH = register_task(
     Task(
         name="pets_halfcheetah",
@@ -130,6 +135,6 @@ HALFCHEETAH = register_task(
         action_high=1.0,
         description="PETS HalfCheetah: run forward, 1000 steps, dt 0.05",
         presets={"cpu": CPU_PRESET, "paper": PAPER_PRESET, "icem_cpu": ICEM_CPU_PRESET,
-                 "icem_clamp": ICEM_CLAMP_PRESET},
+                 "icem_clamp": ICEM_CLAMP_PRESET, "icem_clamp_pitch": ICEM_CLAMP_PITCH_PRESET},
     )
 )

@@ -81,7 +81,9 @@ class Preset:
 
     ``state_margin`` (``None``: off) makes the model clamp its predicted
     means to the training states' range widened by that fraction of it
-    (:class:`~torchrl_aui.models.ProbabilisticEnsemble`).
+    (:class:`~torchrl_aui.models.ProbabilisticEnsemble`), but for the
+    observation entries in ``unclamped_dims`` (one index or several, e.g.
+    ``--set unclamped_dims=2``).
 
     ``planner`` picks the planner that :func:`~torchrl_aui.factory.make_planner`
     builds: ``"cem"`` (:class:`~torchrl_aui.planners.CEMPlanner`) or
@@ -114,8 +116,10 @@ class Preset:
     noise_beta: float = 2.0
     execute_best: bool = False
     state_margin: float | None = None
+    unclamped_dims: tuple[int, ...] = ()
 
     def __post_init__(self):
+        object.__setattr__(self, "weight_decays", tuple(self.weight_decays))
         for name, least in _INTEGER_FIELDS.items():
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < least:
@@ -135,6 +139,13 @@ class Preset:
         if margin is not None and (isinstance(margin, bool) or not isinstance(margin, numbers.Real)
                                    or not 0 <= margin < math.inf):
             raise ValueError(f"Preset: state_margin must be None or a finite number >= 0, got {margin!r}")
+        dims = self.unclamped_dims
+        dims = (dims,) if isinstance(dims, numbers.Integral) and not isinstance(dims, bool) else tuple(dims)
+        if any(isinstance(d, bool) or not isinstance(d, numbers.Integral) or d < 0 for d in dims):
+            raise ValueError(f"Preset: unclamped_dims must be observation indices >= 0, got {self.unclamped_dims!r}")
+        if dims and margin is None:
+            raise ValueError(f"Preset: unclamped_dims {dims!r} needs state_margin (without it nothing is clamped)")
+        object.__setattr__(self, "unclamped_dims", dims)
         if len(self.weight_decays) != self.num_layers + 1:
             raise ValueError(
                 f"weight_decays needs num_layers + 1 = {self.num_layers + 1} values "

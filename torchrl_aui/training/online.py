@@ -409,7 +409,7 @@ def load_pretrained(path: str | Path, *, device="cpu"):
     """
     ckpt = load_checkpoint(path)
     task = get_task(ckpt["task"])
-    preset = Preset(**{**ckpt["preset"], "weight_decays": tuple(ckpt["preset"]["weight_decays"])})
+    preset = Preset(**ckpt["preset"])
     model = make_model(task, preset, device=device)
     try:
         model.load_state_dict(ckpt["model"])
