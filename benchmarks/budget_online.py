@@ -20,6 +20,10 @@ task's rows of ``--csv``:
 * ``replan_rate``: over all planner episodes and seeds;
 * ``rate_err_max``: the largest ``|episode rate - target|`` after the first
   ``--burn-in`` planner episodes, over every seed;
+* ``seeds``: the method's seeds with a finished run; the comparisons with
+  PETS (``reward_ratio``, ``flops_ratio``, ``wall_ratio``, ``headroom``)
+  use those of them that PETS ran too, the one with N-Skip those that
+  N-Skip ran;
 * ``reward_ratio``: the mean over seeds of the best episode, over PETS'
   (for costs, PETS' over the method's: higher is better);
 * ``diff_vs_nskip``, ``diff_ci_low``, ``diff_ci_high``: the paired mean
@@ -106,22 +110,23 @@ def row_of(task: str, label: str, runs: dict[int, dict], methods: dict, episodes
            split: int) -> dict:
     target = target_of(label)
     base = methods["Baseline"]
-    seeds = sorted(s for s in runs if s in base and len(runs[s]["rows"]) > episodes)
-    rows = {s: runs[s]["rows"][: episodes + 1] for s in seeds}
+    finished = sorted(s for s in runs if len(runs[s]["rows"]) > episodes)
+    seeds = [s for s in finished if s in base and len(base[s]["rows"]) > episodes]
+    rows = {s: runs[s]["rows"][: episodes + 1] for s in finished}
     base_rows = {s: base[s]["rows"][: episodes + 1] for s in seeds}
-    rates = [r["replans"] / r["steps"] for s in seeds for r in rows[s][1:]]
-    late = [r["replans"] / r["steps"] for s in seeds for r in rows[s][1 + burn_in:]]
+    rates = [r["replans"] / r["steps"] for s in finished for r in rows[s][1:]]
+    late = [r["replans"] / r["steps"] for s in finished for r in rows[s][1 + burn_in:]]
     best = float(np.mean([max(r["episode_reward"] for r in rows[s][1:]) for s in seeds]))
     base_best = float(np.mean([max(r["episode_reward"] for r in base_rows[s][1:]) for s in seeds]))
     flops = lambda rr: sum(r["plan_flops"] + r["gate_flops"] for r in rr[1:])  # noqa: E731
     wall = lambda rr: sum(r["iteration_time"] for r in rr)  # noqa: E731
-    out = {"task": task, "method": label, "target_rate": "" if target is None else target, "seeds": len(seeds),
+    out = {"task": task, "method": label, "target_rate": "" if target is None else target, "seeds": len(finished),
            "replan_rate": float(np.mean(rates)),
            "rate_err_max": "" if target is None else max(abs(x - target) for x in late),
            "reward_ratio": relative_reward(best, base_best), "best_reward": best,
            "flops_ratio": float(np.mean([flops(rows[s]) for s in seeds]) / np.mean([flops(base_rows[s]) for s in seeds])),
            "wall_ratio": float(np.mean([wall(rows[s]) for s in seeds]) / np.mean([wall(base_rows[s]) for s in seeds]))}
-    early_late = [(d[:split], d[split:]) for s in seeds for k, d in runs[s]["replanned"].items()
+    early_late = [(d[:split], d[split:]) for s in finished for k, d in runs[s]["replanned"].items()
                   if burn_in < k <= episodes and d]
     out["early_rate"] = (float(np.mean([e.count("1") / len(e) for e, _ in early_late])) if early_late else "")
     out["late_rate"] = (float(np.mean([x.count("1") / len(x) for _, x in early_late])) if early_late else "")
@@ -131,15 +136,15 @@ def row_of(task: str, label: str, runs: dict[int, dict], methods: dict, episodes
         out[key] = ""
     first = episodes // 2 + 1
     if _NSKIP.fullmatch(label):
-        headroom = paired_episodes(base_rows, rows, first=first)
+        headroom = paired_episodes(base_rows, {s: rows[s] for s in seeds}, first=first)
         out.update(headroom=headroom["diff_mean"], headroom_ci_low=headroom["diff_ci_low"],
                    headroom_ci_high=headroom["diff_ci_high"])
     if nskip in methods and "@" in label:
-        other = {s: methods[nskip][s]["rows"][: episodes + 1] for s in seeds
+        other = {s: methods[nskip][s]["rows"][: episodes + 1] for s in finished
                  if s in methods[nskip] and len(methods[nskip][s]["rows"]) > episodes}
         paired = paired_episodes({s: rows[s] for s in other}, other, first=first)
         per_seed = [float(np.mean([rows[s][k]["episode_reward"] - other[s][k]["episode_reward"]
-                                   for k in range(first, episodes + 1)])) for s in seeds if s in other]
+                                   for k in range(first, episodes + 1)])) for s in finished if s in other]
         out.update(diff_vs_nskip=paired["diff_mean"], diff_ci_low=paired["diff_ci_low"],
                    diff_ci_high=paired["diff_ci_high"])
         _, out["seed_ci_low"], out["seed_ci_high"] = mean_interval(per_seed)

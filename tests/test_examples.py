@@ -241,6 +241,7 @@ def test_halfcheetah_gpu_script_runs_its_experiment_on_cpu(tmp_path):
 def test_budget_online_compares_budgets_with_nskip_and_pets(tmp_path, capsys):
     import csv
 
+    from torchrl_aui.analysis import relative_reward
     from torchrl_aui.experiments import run_exp2
 
     gates = ["baseline", "nskip:n=2", "spread:budget=0.34,budget_min_scores=3"]
@@ -271,6 +272,15 @@ def test_budget_online_compares_budgets_with_nskip_and_pets(tmp_path, capsys):
     printed = capsys.readouterr().out
     assert "| SPREAD@0.34,min_scores=3 | 0.34 | 2 |" in printed
     assert f"| NSKIP2 | 0.333333 | {nskip['headroom']:+.2f} [" in printed
+    methods = bench.read_methods([tmp_path / "runs"])
+    del methods["Baseline"][1]  # a seed PETS did not run: still paired with N-Skip, left out of the PETS ratios
+    label = "SPREAD@0.34,min_scores=3"
+    alone = bench.row_of("t", label, methods[label], methods, 4, 1, 10)
+    assert alone["seeds"] == 2 and alone["diff_vs_nskip"] == budget["diff_vs_nskip"]
+    best = lambda run: max(r["episode_reward"] for r in run["rows"][1:])  # noqa: E731
+    assert alone["rate_err_max"] == budget["rate_err_max"]
+    ratio = relative_reward(best(methods[label][0]), best(methods["Baseline"][0]))
+    assert alone["reward_ratio"] == pytest.approx(ratio)
     more = tmp_path / "more"  # seeds run later elsewhere join the method; of a seed in both, the longest run counts
     for label, seed in (("NSKIP2", "seed1"), ("NSKIP2", "seed0"), ("Baseline", "seed1"), ("Baseline", "seed0")):
         shutil.copytree(tmp_path / "runs" / label / seed, more / label / ("seed7" if seed == "seed1" else seed))
