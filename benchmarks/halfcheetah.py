@@ -9,7 +9,8 @@ training resumes where it stopped) and, where it is there, the run's
 ``checkpoint.pt``, whose buffer holds every real step. Writes
 ``learning.csv`` (seed, episode, reward, replanning rate, planning FLOPs,
 plan / train / episode time, cumulative wall time, the share of the
-episode's steps the cheetah spent on its back and the first such step),
+episode's steps the cheetah spent on its back, the first such step and the
+largest turn of its torso ``|rooty|``),
 ``learning.png`` (reward against episode and against wall time, with a
 quarter of the paper's PETS, and the share on its back against episode)
 and prints the table of every seed's best episode so far.
@@ -31,7 +32,7 @@ PAPER_PETS = 12764.0
 """The paper's Experiment I PETS reward on HalfCheetah (its appendix table)."""
 
 COLUMNS = ("seed", "iteration", "episode_reward", "replan_rate", "plan_flops", "plan_time", "train_time",
-           "episode_time", "wall_time", "upside_down", "flip_step")
+           "episode_time", "wall_time", "upside_down", "flip_step", "pitch_max")
 
 
 def read_runs(runs: Path) -> dict[int, list[dict]]:
@@ -46,7 +47,10 @@ def read_runs(runs: Path) -> dict[int, list[dict]]:
 
 
 def add_posture(rows: list[dict], checkpoint: Path) -> None:
-    """Adds ``upside_down`` (share of the episode's steps) and ``flip_step`` (the first, or -1) to each row.
+    """Adds ``upside_down`` (share of the steps), ``flip_step`` (the first, or -1) and ``pitch_max`` to each row.
+
+    ``pitch_max`` is the largest ``|rooty|`` of the episode: past pi the cheetah has turned over, past 2 pi it
+    has rolled on through a whole turn.
 
     The checkpoint's buffer holds the real steps of every episode in order, ``row["steps"]`` of each; rows past
     the buffer (a checkpoint older than the metrics) are left without them.
@@ -60,6 +64,7 @@ def add_posture(rows: list[dict], checkpoint: Path) -> None:
         back = upside_down(obs[start:end])
         row["upside_down"] = float(back.float().mean())
         row["flip_step"] = int(back.nonzero()[0, 0]) if bool(back.any()) else -1
+        row["pitch_max"] = float(obs[start:end, 2].abs().max())
         start = end
 
 

@@ -355,6 +355,7 @@ def test_halfcheetah_report_counts_the_steps_on_its_back_from_the_checkpoints_bu
     table = bench.main(["--runs", str(tmp_path), "--out", str(tmp_path / "report")])
     rows = list(csv.DictReader(open(tmp_path / "report" / "learning.csv")))
     assert [(r["upside_down"], r["flip_step"]) for r in rows] == [("0.0", "-1"), ("0.5", "2"), ("", "")]
+    assert [r["pitch_max"] for r in rows][::2] == ["0.0", ""] and float(rows[1]["pitch_max"]) == pytest.approx(math.pi)
     assert table.splitlines()[-1].endswith("|  |")  # episode 2 is past the buffer, so no count of the seed
 
 
