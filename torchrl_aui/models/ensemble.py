@@ -22,14 +22,6 @@ from ..processing import add_delta, delta_target, identity
 __all__ = ["ProbabilisticEnsemble"]
 
 
-def _check_unclamped(dims: Sequence[int], obs_dim: int, margin: float | None) -> tuple[int, ...]:
-    dims = tuple(dims)
-    if any(isinstance(d, bool) or not isinstance(d, numbers.Integral) or not 0 <= d < obs_dim for d in dims):
-        raise ValueError(f"unclamped_dims must be observation indices in [0, {obs_dim}), got {dims!r}")
-    if dims and margin is None:
-        raise ValueError(f"unclamped_dims {dims!r} needs state_margin: without it nothing is clamped")
-    return tuple(int(d) for d in dims)
-
 # MKL's batched sgemm is 2-4x slower on a [in, out] row-major weight with out <= 8
 # (the output layer of small-observation tasks) than on its column-major copy,
 # once there are a few rows; wider layers are faster row-major (1 thread, fp32).
@@ -40,6 +32,15 @@ _NARROW_MIN_ROWS = 16
 # rows; their outputs matched the unblocked ones bitwise in every shape tried.
 _BLOCK_BYTES = 5 * 2**19
 _BLOCK_MIN_ROWS = 64
+
+
+def _check_unclamped(dims: Sequence[int], obs_dim: int, margin: float | None) -> tuple[int, ...]:
+    dims = tuple(dims)
+    if any(isinstance(d, bool) or not isinstance(d, numbers.Integral) or not 0 <= d < obs_dim for d in dims):
+        raise ValueError(f"unclamped_dims must be observation indices in [0, {obs_dim}), got {dims!r}")
+    if dims and margin is None:
+        raise ValueError(f"unclamped_dims {dims!r} needs state_margin: without it nothing is clamped")
+    return tuple(int(d) for d in dims)
 
 
 class ProbabilisticEnsemble(TensorDictModuleBase):
