@@ -21,7 +21,6 @@ from ..processing import add_delta, delta_target, identity
 
 __all__ = ["ProbabilisticEnsemble"]
 
-
 # MKL's batched sgemm is 2-4x slower on a [in, out] row-major weight with out <= 8
 # (the output layer of small-observation tasks) than on its column-major copy,
 # once there are a few rows; wider layers are faster row-major (1 thread, fp32).
