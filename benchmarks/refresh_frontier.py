@@ -48,12 +48,23 @@ SETTINGS = {
     "spread 0.1 + refresh every 2nd step": ("spread:tau=0.1", "nskip:n=1"),
     "refresh(36) every step": ("nskip:n=24", "nskip:n=0", {**CHEAP, "population": 36}),
     "refresh(76) every step": ("nskip:n=24", "nskip:n=0", {**CHEAP, "population": 76}),
+    "fsa 0.8 refresh(36)": ("nskip:n=24", "fsa:c=0.8", {**CHEAP, "population": 36}),
+    "fsa 0.7 refresh(36)": ("nskip:n=24", "fsa:c=0.7", {**CHEAP, "population": 36}),
+    "fsa 0.9 refresh(56)": ("nskip:n=24", "fsa:c=0.9", {**CHEAP, "population": 56}),
+    "fsa 0.85 refresh(56)": ("nskip:n=24", "fsa:c=0.85", {**CHEAP, "population": 56}),
+    "fsa 0.5 refresh(56)": ("nskip:n=24", "fsa:c=0.5", {**CHEAP, "population": 56}),
+    "fsa 0.5 refresh(116)": ("nskip:n=24", "fsa:c=0.5", {**CHEAP, "population": 116}),
 }
 """``setting: (gate spec, refresh gate spec or None[, refresh planner])``, the refresh planner :data:`CHEAP`
 unless given. N-Skip(24) keeps a plan until it is used up; with a refresh every k steps a plan never gets that old,
 so its settings plan fully once (and N-Skip(n) under a refresh at every step never replans fully either: a refresh
 restarts the plan's age). The first 15 were fixed before any episode ran; the last two, for 4 and 8 % of
-PETS-CEM's FLOPs (a refresh of 36 and 76 candidates), after the first 15 had been seen."""
+PETS-CEM's FLOPs (a refresh of 36 and 76 candidates), after the first 15 had been seen. The six ``fsa`` settings
+refresh only where FSA (at percentile ``c`` of the checkpoint's step-0 errors) distrusts the kept plan, with a larger
+refresh; they were chosen from a pilot on another model (seeds 100-104 of an iCEM-trained Cartpole model) before any
+episode of them ran on this one, the first four for about 2 % of PETS-CEM's FLOPs, the last two for about 4 and 8 %.
+The setting that stands for graded replanning at 2 % is fixed by a rule set before those episodes: the highest mean
+reward on seeds 0-9 among the settings at <= 2 % of PETS-CEM's FLOPs."""
 
 
 def jobs(checkpoint: str, seeds) -> list[dict]:
