@@ -159,18 +159,32 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def load_reference(path: str, seeds) -> list[dict]:
+    """PETS-CEM's (``baseline``) episodes of ``seeds`` in ``path``; exits if one is missing."""
+    reference = [r for r in read_jsonl(path, what="reference episodes")
+                 if r.get("spec") == "baseline" and r["seed"] in seeds]
+    if len(reference) != len(seeds):
+        raise SystemExit(f"{path} lacks PETS ('baseline') episodes of seeds "
+                         f"{sorted(set(seeds) - {r['seed'] for r in reference})}")
+    return reference
+
+
 def main(argv=None) -> list[dict]:
     args = build_parser().parse_args(argv)
     out = Path(args.out)
     seeds = list(args.seeds)
-    reference = [r for r in read_jsonl(args.reference, what="reference episodes")
-                 if r.get("spec") == "baseline" and r["seed"] in seeds]
-    if len(reference) != len(seeds):
-        raise SystemExit(f"{args.reference} lacks PETS ('baseline') episodes of seeds "
-                         f"{sorted(set(seeds) - {r['seed'] for r in reference})}")
+    if Path(args.reference).exists():
+        reference = load_reference(args.reference, seeds)
+    else:
+        reference = None
+        print(f"{args.reference} does not exist yet: running the episodes, reporting once it does")
     runner = SweepRunner.from_args(args)
     todo = jobs(args.checkpoint, seeds)
     records = runner.run(run_episode, todo, out / "episodes.jsonl", key=("setting", "seed"), desc="episodes")
+    if reference is None:
+        if not Path(args.reference).exists():
+            raise SystemExit(f"episodes logged in {out / 'episodes.jsonl'}; rerun with {args.reference} to report")
+        reference = load_reference(args.reference, seeds)
     records = [{**r, "setting": job["setting"]} for job, r in zip(todo, records)]  # the runner keeps job order
     rows = report(records, reference)
     with open(out / "table.csv", "w", newline="") as f:

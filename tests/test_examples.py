@@ -429,3 +429,6 @@ def test_refresh_frontier_compares_graded_settings_with_nskip_at_equal_flops(che
     with pytest.raises(SystemExit, match="lacks PETS"):
         bench.main(["--checkpoint", checkpoint, "--reference", str(reference), "--seeds", "7",
                     "--out", str(tmp_path / "x")])
+    with pytest.raises(SystemExit, match="rerun with"):  # no reference yet: the episodes are logged, no report
+        bench.main(["--checkpoint", checkpoint, "--reference", str(tmp_path / "later.jsonl"), "--seeds", "0", "1",
+                    "--out", str(tmp_path / "out")])
