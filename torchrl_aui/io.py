@@ -254,34 +254,50 @@ def append_jsonl(path: str | os.PathLike, record: Any) -> None:
 
 
 def provenance() -> dict[str, Any]:
-    """Where a result is made: ``python``, ``platform``, ``cpu`` (its model name), ``torch_threads`` and ``packages``.
+    """Where a result is made: ``python``, ``platform``, ``cpu``, ``cpu_id``, ``cpu_capability``, ``torch_threads``
+    and ``packages``.
 
-    ``packages`` maps each of :data:`PROVENANCE_PACKAGES` to its installed
-    version (``None`` if absent). Floating-point results repeat exactly only
-    on the same CPU and versions, so every committed result should carry it.
+    ``cpu`` is the model name, ``cpu_id`` the family, model and stepping
+    (``/proc/cpuinfo``; a virtual machine may name every AMD EPYC alike,
+    while family 25 model 1 is Zen 3 and model 17 Zen 4), and
+    ``cpu_capability`` the vector instructions torch's CPU kernels use
+    (``"AVX2"``, ``"AVX512"``, ...). ``packages`` maps each of
+    :data:`PROVENANCE_PACKAGES` to its installed version (``None`` if
+    absent). Floating-point results repeat exactly only on the same CPU and
+    versions (one command gave other episodes on a Zen 3 than on a Zen 4
+    CPU), so every committed result should carry it.
 
     Examples:
         >>> info = provenance()
-        >>> sorted(info) == ["cpu", "packages", "platform", "python", "torch_threads"]
+        >>> sorted(info) == ["cpu", "cpu_capability", "cpu_id", "packages", "platform", "python", "torch_threads"]
         True
     """
     import platform
     from importlib import metadata
 
     cpu = platform.processor() or platform.machine()
+    fields = {}
     try:
         with open("/proc/cpuinfo") as f:
-            cpu = next((line.split(":", 1)[1].strip() for line in f if line.startswith("model name")), cpu)
+            for line in f:
+                if not line.strip():
+                    break  # the first processor's block
+                name, _, value = line.partition(":")
+                fields[name.strip()] = value.strip()
     except OSError:
         pass
+    cpu = fields.get("model name", cpu)
+    cpu_id = (" ".join(f"{k} {fields[n]}" for k, n in (("family", "cpu family"), ("model", "model"),
+                                                         ("stepping", "stepping")) if n in fields) or None)
     packages = {}
     for name in PROVENANCE_PACKAGES:
         try:
             packages[name] = metadata.version(name)
         except metadata.PackageNotFoundError:
             packages[name] = None
-    return {"python": platform.python_version(), "platform": platform.platform(), "cpu": cpu,
-            "torch_threads": torch.get_num_threads(), "packages": packages}
+    return {"python": platform.python_version(), "platform": platform.platform(), "cpu": cpu, "cpu_id": cpu_id,
+            "cpu_capability": torch.backends.cpu.get_cpu_capability(), "torch_threads": torch.get_num_threads(),
+            "packages": packages}
 
 
 LOCK_NAME = ".torchrl_aui.lock"
