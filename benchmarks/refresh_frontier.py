@@ -15,7 +15,9 @@ graded setting is compared with iCEM + N-Skip at the same FLOPs, paired by
 seed: N-Skip's reward on a seed is interpolated linearly between the two
 N-Skip settings around the graded setting's mean FLOPs (Student's t
 interval over the seeds). The log (``episodes.jsonl``) resumes; writes
-``table.csv`` and ``table.md``.
+``table.csv`` and ``table.md``. A ``--reference`` that does not exist yet
+(PETS-CEM still running beside it) only defers the report: the episodes
+run and are logged, and the same command reports once it exists.
 """
 from __future__ import annotations
 
