@@ -15,9 +15,10 @@ graded setting is compared with iCEM + N-Skip at the same FLOPs, paired by
 seed: N-Skip's reward on a seed is interpolated linearly between the two
 N-Skip settings around the graded setting's mean FLOPs (Student's t
 interval over the seeds). The log (``episodes.jsonl``) resumes; writes
-``table.csv`` and ``table.md``. A ``--reference`` that does not exist yet
-(PETS-CEM still running beside it) only defers the report: the episodes
-run and are logged, and the same command reports once it exists.
+``table.csv`` and ``table.md``. A ``--reference`` that lacks seeds or does
+not exist yet (PETS-CEM still running beside it) only defers the report:
+the episodes run and are logged, and the same command reports once it has
+them.
 """
 from __future__ import annotations
 
@@ -161,32 +162,37 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _baseline(path: str, seeds) -> list[dict]:
+    return [r for r in read_jsonl(path, what="reference episodes") if r.get("spec") == "baseline" and r["seed"] in seeds]
+
+
+def missing_reference(path: str, seeds) -> list[int]:
+    """The ``seeds`` whose PETS-CEM (``baseline``) episode ``path`` lacks (all of them if it does not exist)."""
+    have = {r["seed"] for r in _baseline(path, seeds)} if Path(path).exists() else set()
+    return sorted(set(seeds) - have)
+
+
 def load_reference(path: str, seeds) -> list[dict]:
     """PETS-CEM's (``baseline``) episodes of ``seeds`` in ``path``; exits if one is missing."""
-    reference = [r for r in read_jsonl(path, what="reference episodes")
-                 if r.get("spec") == "baseline" and r["seed"] in seeds]
-    if len(reference) != len(seeds):
-        raise SystemExit(f"{path} lacks PETS ('baseline') episodes of seeds "
-                         f"{sorted(set(seeds) - {r['seed'] for r in reference})}")
-    return reference
+    missing = missing_reference(path, seeds)
+    if missing:
+        raise SystemExit(f"{path} lacks PETS ('baseline') episodes of seeds {missing}; the episodes are logged, "
+                         f"rerun once it has them to report")
+    return _baseline(path, seeds)
 
 
 def main(argv=None) -> list[dict]:
     args = build_parser().parse_args(argv)
     out = Path(args.out)
     seeds = list(args.seeds)
-    if Path(args.reference).exists():
-        reference = load_reference(args.reference, seeds)
-    else:
-        reference = None
-        print(f"{args.reference} does not exist yet: running the episodes, reporting once it does")
+    missing = missing_reference(args.reference, seeds)
+    if missing:
+        print(f"{args.reference} lacks PETS-CEM's episodes of seeds {missing}: running the episodes, "
+              f"reporting once it has them")
     runner = SweepRunner.from_args(args)
     todo = jobs(args.checkpoint, seeds)
     records = runner.run(run_episode, todo, out / "episodes.jsonl", key=("setting", "seed"), desc="episodes")
-    if reference is None:
-        if not Path(args.reference).exists():
-            raise SystemExit(f"episodes logged in {out / 'episodes.jsonl'}; rerun with {args.reference} to report")
-        reference = load_reference(args.reference, seeds)
+    reference = load_reference(args.reference, seeds)
     records = [{**r, "setting": job["setting"]} for job, r in zip(todo, records)]  # the runner keeps job order
     rows = report(records, reference)
     with open(out / "table.csv", "w", newline="") as f:

@@ -429,6 +429,7 @@ def test_refresh_frontier_compares_graded_settings_with_nskip_at_equal_flops(che
     with pytest.raises(SystemExit, match="lacks PETS"):
         bench.main(["--checkpoint", checkpoint, "--reference", str(reference), "--seeds", "7",
                     "--out", str(tmp_path / "x")])
-    with pytest.raises(SystemExit, match="rerun with"):  # no reference yet: the episodes are logged, no report
+    assert len((tmp_path / "x" / "episodes.jsonl").read_text().splitlines()) == 4  # seed 7's episodes ran and wait for the reference
+    with pytest.raises(SystemExit, match="rerun once"):  # no reference yet: the episodes are logged, no report
         bench.main(["--checkpoint", checkpoint, "--reference", str(tmp_path / "later.jsonl"), "--seeds", "0", "1",
                     "--out", str(tmp_path / "out")])
