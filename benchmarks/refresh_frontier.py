@@ -14,7 +14,10 @@ seeds, e.g. the 200-candidate CEM of the offline budget comparison). Each
 graded setting is compared with iCEM + N-Skip at the same FLOPs, paired by
 seed: N-Skip's reward on a seed is interpolated linearly between the two
 N-Skip settings around the graded setting's mean FLOPs (Student's t
-interval over the seeds). The log (``episodes.jsonl``) resumes; writes
+interval over the seeds). A refresh that a gate other than N-Skip triggers
+is also compared, the same way, with the refresh schedules (one plan, then
+a refresh every k steps, of any size) at its FLOPs: does the gate pick the
+steps better than a clock? The log (``episodes.jsonl``) resumes; writes
 ``table.csv`` and ``table.md``. A ``--reference`` that lacks seeds or does
 not exist yet (PETS-CEM still running beside it) only defers the report:
 the episodes run and are logged, and the same command reports once it has
@@ -86,8 +89,21 @@ def flops(record: dict) -> float:
     return record["plan_flops"] + record.get("refresh_flops", 0) + record["gate_flops"]
 
 
+def scheduled(setting: str) -> bool:
+    """One plan, then a refresh every k steps (of any size): the schedule that a gated refresh must beat."""
+    spec, refresh, *_ = SETTINGS[setting]
+    return spec == "nskip:n=24" and refresh is not None and refresh.startswith("nskip:")
+
+
+def gated(setting: str) -> bool:
+    """A refresh where a gate other than N-Skip distrusts the kept plan."""
+    refresh = SETTINGS[setting][1]
+    return refresh is not None and not refresh.startswith("nskip:")
+
+
 def report(records: list[dict], reference: list[dict]) -> list[dict]:
-    """One row per setting: reward, FLOPs against PETS-CEM's, and graded settings against N-Skip at equal FLOPs."""
+    """One row per setting: reward, FLOPs against PETS-CEM's, graded settings against N-Skip at equal FLOPs, and
+    gated refreshes against the refresh schedules (:func:`scheduled`) at equal FLOPs, all paired by seed."""
     pets_cem = sum(flops(r) for r in reference) / len(reference)
     pets_cem_reward = sum(r["reward"] for r in reference) / len(reference)
     per_plan = sum(flops(r) for r in records if r["setting"] == "nskip0") / sum(
@@ -97,6 +113,7 @@ def report(records: list[dict], reference: list[dict]) -> list[dict]:
         return {**r, "replans": flops(r) / per_plan}
 
     curve = [as_rate(r) for r in records if r["setting"].startswith("nskip")]
+    schedule = [as_rate(r) for r in records if scheduled(r["setting"])]
     rows = []
     for setting in SETTINGS:
         eps = [r for r in records if r["setting"] == setting]
@@ -115,6 +132,10 @@ def report(records: list[dict], reference: list[dict]) -> list[dict]:
             cmp = paired_vs_nskip([as_rate(r) for r in eps], curve)
             row.update({k: cmp[k] for k in ("nskip_reward_mean", "diff_mean", "diff_ci_low", "diff_ci_high")})
             row["wins"] = f"{sum(d > 0 for d in cmp['diffs'])}/{len(cmp['diffs'])}"
+        if gated(setting) and schedule:
+            cmp = paired_vs_nskip([as_rate(r) for r in eps], schedule)
+            row.update({"schedule_reward_mean": cmp["nskip_reward_mean"], "vs_schedule_mean": cmp["diff_mean"],
+                        "vs_schedule_ci_low": cmp["diff_ci_low"], "vs_schedule_ci_high": cmp["diff_ci_high"]})
         rows.append(row)
     return rows
 
@@ -142,10 +163,18 @@ def markdown(rows: list[dict]) -> str:
         return [r["setting"], r["seeds"], f"{r['reward_mean']:.1f} ± {r['reward_std']:.1f}",
                 f"{100 * r['reward_vs_pets_cem']:.1f} %", f"{100 * r['flops_vs_pets_cem']:.2f} %",
                 f"{r['replan_rate']:.3f}", f"{r['refresh_rate']:.3f}", f"{r['plan_time']:.1f}",
-                f"{r['nskip_reward_mean']:.1f}" if "nskip_reward_mean" in r else "", diff, r.get("wins", "")]
+                f"{r['nskip_reward_mean']:.1f}" if "nskip_reward_mean" in r else "", diff, r.get("wins", ""),
+                f"{r['schedule_reward_mean']:.1f}" if "schedule_reward_mean" in r else "", vs_schedule(r)]
+
+    def vs_schedule(r):
+        if "vs_schedule_mean" not in r or math.isnan(r["vs_schedule_mean"]):
+            return ""
+        return f"{r['vs_schedule_mean']:+.1f} [{r['vs_schedule_ci_low']:+.1f}, {r['vs_schedule_ci_high']:+.1f}]"
+
     return markdown_table(["setting", "seeds", "reward", "of PETS-CEM", "FLOPs of PETS-CEM", "full replans",
                            "refreshes", "plan time [s]", "iCEM + N-Skip at those FLOPs",
-                           "difference [95 % CI]", "seeds won"], [fmt(r) for r in rows])
+                           "difference [95 % CI]", "seeds won", "refresh schedule at those FLOPs",
+                           "difference [95 % CI]"], [fmt(r) for r in rows])
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -1,5 +1,6 @@
 """The example scripts run end to end on the tiny task (CleanRL-style smoke tests)."""
 import json
+import math
 import shutil
 from pathlib import Path
 
@@ -403,19 +404,26 @@ def test_refresh_frontier_compares_graded_settings_with_nskip_at_equal_flops(che
     monkeypatch.setattr(bench, "CHEAP", {"population": 4, "elites": 2, "iterations": 1})
     monkeypatch.setattr(bench, "SETTINGS", {"nskip0": ("nskip:n=0", None), "nskip1": ("nskip:n=1", None),
                                             "nskip5": ("nskip:n=5", None),
-                                            "refresh every 2nd step": ("nskip:n=24", "nskip:n=1")})
+                                            "refresh every step": ("nskip:n=24", "nskip:n=0"),
+                                            "refresh every 2nd step": ("nskip:n=24", "nskip:n=1"),
+                                            "fsa refresh": ("nskip:n=24", "fsa:c=0.5")})
     reference = tmp_path / "reference.jsonl"
     reference.write_text("".join(json.dumps(run_episode({"checkpoint": checkpoint, "spec": "baseline",
                                                          "seed": s})) + "\n" for s in (0, 1)))
     rows = bench.main(["--checkpoint", checkpoint, "--reference", str(reference), "--seeds", "0", "1",
                        "--out", str(tmp_path / "out")])
     by = {r["setting"]: r for r in rows}
-    assert list(by) == ["nskip0", "nskip1", "nskip5", "refresh every 2nd step"]
+    assert list(by) == ["nskip0", "nskip1", "nskip5", "refresh every step", "refresh every 2nd step", "fsa refresh"]
     graded = by["refresh every 2nd step"]
     assert 0 < graded["refresh_rate"] < 1 and graded["replan_rate"] < by["nskip5"]["replan_rate"]
     assert by["nskip5"]["flops_vs_pets_cem"] < by["nskip1"]["flops_vs_pets_cem"] < by["nskip0"]["flops_vs_pets_cem"]
     assert "diff_mean" in graded and "diff_mean" not in by["nskip1"]
-    assert len(list(csv.DictReader(open(tmp_path / "out" / "table.csv")))) == 4
+    # only the gated refresh is held against the refresh schedules, at its own FLOPs
+    assert "vs_schedule_mean" in by["fsa refresh"] and "vs_schedule_mean" not in graded
+    low, high = sorted(by[s]["reward_mean"] for s in ("refresh every step", "refresh every 2nd step"))
+    if not math.isnan(by["fsa refresh"]["vs_schedule_mean"]):
+        assert low <= by["fsa refresh"]["schedule_reward_mean"] <= high
+    assert len(list(csv.DictReader(open(tmp_path / "out" / "table.csv")))) == 6
     monkeypatch.syspath_prepend(str(Path(bench.__file__).parent))  # as when the script runs from its folder
     frontier = tmp_path / "compute_frontier.csv"
     frontier.write_text("task,planner,gate,seeds,reward_mean,reward_std,flops_per_episode,flops_ratio_vs_pets_cem,"
@@ -425,11 +433,11 @@ def test_refresh_frontier_compares_graded_settings_with_nskip_at_equal_flops(che
     assert again == rows
     written = list(csv.DictReader(open(frontier)))
     assert [(r["task"], r["refresh"]) for r in written[:2]] == [("cartpole", "none"), ("cartpole_seed1", "none")]
-    assert written[-1]["gate"] == "nskip:n=24" and written[-1]["refresh"] == "nskip:n=1 population=4 elites=2 iterations=1"
+    assert written[-1]["gate"] == "nskip:n=24" and written[-1]["refresh"] == "fsa:c=0.5 population=4 elites=2 iterations=1"
     with pytest.raises(SystemExit, match="lacks PETS"):
         bench.main(["--checkpoint", checkpoint, "--reference", str(reference), "--seeds", "7",
                     "--out", str(tmp_path / "x")])
-    assert len((tmp_path / "x" / "episodes.jsonl").read_text().splitlines()) == 4  # seed 7's episodes ran and wait for the reference
+    assert len((tmp_path / "x" / "episodes.jsonl").read_text().splitlines()) == 6  # seed 7's episodes ran and wait for the reference
     with pytest.raises(SystemExit, match="rerun once"):  # no reference yet: the episodes are logged, no report
         bench.main(["--checkpoint", checkpoint, "--reference", str(tmp_path / "later.jsonl"), "--seeds", "0", "1",
                     "--out", str(tmp_path / "out")])
