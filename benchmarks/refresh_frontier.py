@@ -62,6 +62,9 @@ SETTINGS = {
     "fsa 0.5 refresh(116)": ("nskip:n=24", "fsa:c=0.5", {**CHEAP, "population": 116}),
     "refresh(30, 5 particles) every step": ("nskip:n=24", "nskip:n=0", {**CHEAP, "population": 30, "particles": 5}),
     "refresh(24, 5 particles) every step": ("nskip:n=24", "nskip:n=0", {**CHEAP, "population": 24, "particles": 5}),
+    "refresh(66, 5 particles) every step": ("nskip:n=24", "nskip:n=0", {**CHEAP, "population": 66, "particles": 5}),
+    "refresh(146, 5 particles) every step": ("nskip:n=24", "nskip:n=0",
+                                             {**CHEAP, "population": 146, "particles": 5}),
 }
 """``setting: (gate spec, refresh gate spec or None[, refresh planner])``, the refresh planner :data:`CHEAP`
 unless given. N-Skip(24) keeps a plan until it is used up; with a refresh every k steps a plan never gets that old,
@@ -75,7 +78,8 @@ The setting that stands for graded replanning at 2 % is fixed by a rule set befo
 reward on seeds 0-9 among the settings at <= 2 % of PETS-CEM's FLOPs. The last two (a refresh that scores more
 candidates with half the particles, for about 1.9 and 1.5 %) were added after the others' episodes on seeds 0-9 of the
 Zen 3 model had been seen (no setting was at >= 98 % there at <= 2 %), from the same pilot model; the rule then
-includes them, and the held-out seeds 10-19 confirm or not."""
+includes them, and the held-out seeds 10-19 confirm or not. The rule picked the 30-candidate one (seeds 0-9); the last
+two are the same method at about 4 and 8 %, added then, before they ran."""
 
 
 def jobs(checkpoint: str, seeds) -> list[dict]:
