@@ -16,8 +16,8 @@ seed: N-Skip's reward on a seed is interpolated linearly between the two
 N-Skip settings around the graded setting's mean FLOPs (Student's t
 interval over the seeds). A refresh that a gate other than N-Skip triggers
 is also compared, the same way, with the refresh schedules (one plan, then
-a refresh every k steps, of any size) at its FLOPs: does the gate pick the
-steps better than a clock? The log (``episodes.jsonl``) resumes; writes
+a refresh every k steps, of any population, with as many particles) at its
+FLOPs: does the gate pick the steps better than a clock? The log (``episodes.jsonl``) resumes; writes
 ``table.csv`` and ``table.md``. A ``--reference`` that lacks seeds or does
 not exist yet (PETS-CEM still running beside it) only defers the report:
 the episodes run and are logged, and the same command reports once it has
@@ -104,6 +104,12 @@ def scheduled(setting: str) -> bool:
     return spec == "nskip:n=24" and refresh is not None and refresh.startswith("nskip:")
 
 
+def particles(setting: str) -> int | None:
+    """The refresh planner's particles, ``None`` where it keeps the full planner's."""
+    spec, refresh, *cheap = SETTINGS[setting]
+    return {**CHEAP, **(cheap[0] if cheap else {})}.get("particles")
+
+
 def gated(setting: str) -> bool:
     """A refresh where a gate other than N-Skip distrusts the kept plan."""
     refresh = SETTINGS[setting][1]
@@ -112,7 +118,8 @@ def gated(setting: str) -> bool:
 
 def report(records: list[dict], reference: list[dict]) -> list[dict]:
     """One row per setting: reward, FLOPs against PETS-CEM's, graded settings against N-Skip at equal FLOPs, and
-    gated refreshes against the refresh schedules (:func:`scheduled`) at equal FLOPs, all paired by seed."""
+    gated refreshes against the refresh schedules (:func:`scheduled`, with as many particles) at equal FLOPs, all
+    paired by seed."""
     pets_cem = sum(flops(r) for r in reference) / len(reference)
     pets_cem_reward = sum(r["reward"] for r in reference) / len(reference)
     per_plan = sum(flops(r) for r in records if r["setting"] == "nskip0") / sum(
@@ -122,7 +129,6 @@ def report(records: list[dict], reference: list[dict]) -> list[dict]:
         return {**r, "replans": flops(r) / per_plan}
 
     curve = [as_rate(r) for r in records if r["setting"].startswith("nskip")]
-    schedule = [as_rate(r) for r in records if scheduled(r["setting"])]
     rows = []
     for setting in SETTINGS:
         eps = [r for r in records if r["setting"] == setting]
@@ -141,6 +147,8 @@ def report(records: list[dict], reference: list[dict]) -> list[dict]:
             cmp = paired_vs_nskip([as_rate(r) for r in eps], curve)
             row.update({k: cmp[k] for k in ("nskip_reward_mean", "diff_mean", "diff_ci_low", "diff_ci_high")})
             row["wins"] = f"{sum(d > 0 for d in cmp['diffs'])}/{len(cmp['diffs'])}"
+        schedule = [as_rate(r) for r in records if scheduled(r["setting"])
+                    and particles(r["setting"]) == particles(setting)]
         if gated(setting) and schedule:
             cmp = paired_vs_nskip([as_rate(r) for r in eps], schedule)
             row.update({"schedule_reward_mean": cmp["nskip_reward_mean"], "vs_schedule_mean": cmp["diff_mean"],
