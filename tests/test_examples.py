@@ -393,6 +393,23 @@ def test_halfcheetah_true_model_steps_exactly_like_the_env_and_plans_with_it(tmp
     assert [r["model"] == "true dynamics" for r in csv.DictReader(open(out))] == [True, False]
 
 
+def test_refresh_timing_interleaves_the_settings_in_one_process(checkpoint, tmp_path, monkeypatch):
+    bench = _load_benchmark("refresh_timing")
+    monkeypatch.setattr(bench.rf, "ICEM", {"planner": "icem", "population": 8, "elites": 2, "iterations": 2,
+                                           "particles": 2})
+    monkeypatch.setattr(bench.rf, "CHEAP", {"population": 4, "elites": 2, "iterations": 1})
+    out = tmp_path / "timing.json"
+    summary = bench.main(["--checkpoint", checkpoint, "--seeds", "0", "1", "--settings", "nskip0",
+                          "refresh every step", "--out", str(out)])
+    assert list(summary) == ["nskip0", "refresh every step"]
+    assert summary["refresh every step"]["flops"] < summary["nskip0"]["flops"]
+    assert all(v["plan_time"] > 0 for v in summary.values())
+    record = json.loads(out.read_text())
+    assert [(e["seed"], e["setting"]) for e in record["episodes"]] == [
+        (0, "nskip0"), (0, "refresh every step"), (1, "nskip0"), (1, "refresh every step")]
+    assert record["provenance"]["cpu_capability"]
+
+
 def test_refresh_frontier_compares_graded_settings_with_nskip_at_equal_flops(checkpoint, tmp_path, monkeypatch):
     import csv
 
