@@ -18,7 +18,7 @@ interval over the seeds). A refresh that a gate other than N-Skip triggers
 is also compared, the same way, with the refresh schedules (one plan, then
 a refresh every k steps, of any population, with as many particles) at its
 FLOPs: does the gate pick the steps better than a clock? The log (``episodes.jsonl``) resumes; writes
-``table.csv`` and ``table.md``. A ``--reference`` that lacks seeds or does
+``table.csv``, ``table.md`` and the figure ``frontier.png``. A ``--reference`` that lacks seeds or does
 not exist yet (PETS-CEM still running beside it) only defers the report:
 the episodes run and are logged, and the same command reports once it has
 them.
@@ -173,6 +173,48 @@ def frontier_rows(rows: list[dict], records: list[dict], task: str) -> list[dict
     return out
 
 
+def family(setting: str) -> str:
+    """The legend entry of a setting in :func:`plot`."""
+    spec, refresh, *_ = SETTINGS[setting]
+    if refresh is None:
+        return "iCEM + N-Skip"
+    if gated(setting):
+        return "a refresh where FSA distrusts the plan"
+    if not spec.startswith("nskip"):
+        return f"{spec.split(':')[0].capitalize()} replans, refreshes between"
+    return "one plan, then a refresh every k steps" + (f" ({particles(setting)} particles)" if particles(setting) else "")
+
+
+def plot(rows: list[dict], path: str | Path, title: str = "") -> Path:
+    """Reward (mean ± std) against planning FLOPs as a share of PETS-CEM's, log x, one marker per :func:`family`."""
+    import matplotlib.ticker
+
+    from torchrl_aui.viz.style import new_figure, save_figure
+
+    fig = new_figure((8, 5))
+    ax = fig.subplots()
+    groups: dict[str, list[dict]] = {}
+    for row in rows:
+        groups.setdefault(family(row["setting"]), []).append(row)
+    for (name, rs), marker in zip(groups.items(), "osD^v<>"):
+        rs = sorted(rs, key=lambda r: r["flops_vs_pets_cem"])
+        ax.errorbar([100 * r["flops_vs_pets_cem"] for r in rs], [r["reward_mean"] for r in rs],
+                    yerr=[r["reward_std"] for r in rs], fmt=marker + ("-" if name == "iCEM + N-Skip" else ""),
+                    capsize=3, ms=5, lw=1, label=name)
+    pets_cem = rows[0]["reward_mean"] / rows[0]["reward_vs_pets_cem"]
+    ax.plot([100], [pets_cem], "k*", ms=10, label="PETS-CEM")
+    ax.axhline(0.98 * pets_cem, color="grey", ls="--", lw=1, label="98 % of PETS-CEM")
+    ax.axvline(2, color="grey", ls=":", lw=1, label="2 % of its FLOPs")
+    ax.set_xscale("log")
+    ax.xaxis.set_major_formatter(matplotlib.ticker.FuncFormatter(lambda v, _: f"{v:g} %"))
+    ax.set_ylim(max(min(r["reward_mean"] - r["reward_std"] for r in rows), 0.5 * pets_cem), None)
+    ax.set_xlabel("planning FLOPs per episode, of PETS-CEM's (full plans, refreshes and gate)")
+    ax.set_ylabel(f"reward ({rows[0]['seeds']} seeds, mean ± std)")
+    ax.set_title(title or "Graded replanning: reward against planning FLOPs")
+    ax.legend(fontsize=8, loc="lower right")
+    return save_figure(fig, path)
+
+
 def markdown(rows: list[dict]) -> str:
     def fmt(r):
         diff = (f"{r['diff_mean']:+.1f} [{r['diff_ci_low']:+.1f}, {r['diff_ci_high']:+.1f}]"
@@ -203,7 +245,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default="runs/refresh_frontier")
     p.add_argument("--csv", default=None, help="also write the rows into this compute_frontier.csv (its rows of "
                    "--task replaced, the others kept)")
-    p.add_argument("--task", default="cartpole_seed1", help="the task name of the rows in --csv")
+    p.add_argument("--task", default="cartpole_seed1", help="the task name of the rows in --csv and the figure")
+    p.add_argument("--figure", default=None, help="reward against FLOPs (default: <out>/frontier.png)")
     SweepRunner.add_arguments(p)
     return p
 
@@ -251,6 +294,7 @@ def main(argv=None) -> list[dict]:
         write_rows(args.csv, frontier_rows(rows, records, args.task))
     table = markdown(rows)
     (out / "table.md").write_text(table)
+    plot(rows, args.figure or out / "frontier.png", title=f"Graded replanning, {args.task}, seeds {seeds[0]}-{seeds[-1]}")
     print(table, end="")
     return rows
 

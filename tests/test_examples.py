@@ -441,6 +441,7 @@ def test_refresh_frontier_compares_graded_settings_with_nskip_at_equal_flops(che
     if not math.isnan(by["fsa refresh"]["vs_schedule_mean"]):
         assert low <= by["fsa refresh"]["schedule_reward_mean"] <= high
     assert len(list(csv.DictReader(open(tmp_path / "out" / "table.csv")))) == 6
+    assert (tmp_path / "out" / "frontier.png").stat().st_size > 0
     monkeypatch.syspath_prepend(str(Path(bench.__file__).parent))  # as when the script runs from its folder
     frontier = tmp_path / "compute_frontier.csv"
     frontier.write_text("task,planner,gate,seeds,reward_mean,reward_std,flops_per_episode,flops_ratio_vs_pets_cem,"
