@@ -47,6 +47,8 @@ NSKIP = (0, 1, 2, 3, 5, 7, 9, 14, 19, 29)
 
 SETTINGS = {
     **{f"nskip{n}": ("nskip:n=%d" % n, None) for n in NSKIP},
+    "fsa 0.9647": ("fsa:c=0.9647", None),
+    "spread 0.1": ("spread:tau=0.1", None),
     "refresh every step": ("nskip:n=24", "nskip:n=0"),
     "refresh every 2nd step": ("nskip:n=24", "nskip:n=1"),
     "refresh every 4th step": ("nskip:n=24", "nskip:n=3"),
@@ -69,7 +71,7 @@ SETTINGS = {
 """``setting: (gate spec, refresh gate spec or None[, refresh planner])``, the refresh planner :data:`CHEAP`
 unless given. N-Skip(24) keeps a plan until it is used up; with a refresh every k steps a plan never gets that old,
 so its settings plan fully once (and N-Skip(n) under a refresh at every step never replans fully either: a refresh
-restarts the plan's age). The first 15 were fixed before any episode ran; the last two, for 4 and 8 % of
+restarts the plan's age). The first 15 (without the two plain gates) were fixed before any episode ran; the last two, for 4 and 8 % of
 PETS-CEM's FLOPs (a refresh of 36 and 76 candidates), after the first 15 had been seen. The six ``fsa`` settings
 refresh only where FSA (at percentile ``c`` of the checkpoint's step-0 errors) distrusts the kept plan, with a larger
 refresh; they were chosen from a pilot on another model (seeds 100-104 of an iCEM-trained Cartpole model) before any
@@ -79,7 +81,9 @@ reward on seeds 0-9 among the settings at <= 2 % of PETS-CEM's FLOPs. The last t
 candidates with half the particles, for about 1.9 and 1.5 %) were added after the others' episodes on seeds 0-9 of the
 Zen 3 model had been seen (no setting was at >= 98 % there at <= 2 %), from the same pilot model; the rule then
 includes them, and the held-out seeds 10-19 confirm or not. The rule picked the 30-candidate one (seeds 0-9); the last
-two are the same method at about 4 and 8 %, added then, before they ran."""
+two are the same method at about 4 and 8 %, added then, before they ran. ``fsa 0.9647`` and ``spread 0.1`` (full
+replans only, the thresholds of the Experiment I comparisons) put the best gates on the frontier; added last, before
+they ran on this model."""
 
 
 def jobs(checkpoint: str, seeds) -> list[dict]:
@@ -177,7 +181,7 @@ def family(setting: str) -> str:
     """The legend entry of a setting in :func:`plot`."""
     spec, refresh, *_ = SETTINGS[setting]
     if refresh is None:
-        return "iCEM + N-Skip"
+        return "iCEM + N-Skip" if spec.startswith("nskip") else "iCEM + a gate"
     if gated(setting):
         return "a refresh where FSA distrusts the plan"
     if not spec.startswith("nskip"):
