@@ -17,10 +17,11 @@ N-Skip settings around the graded setting's mean FLOPs (Student's t
 interval over the seeds). A refresh that a gate other than N-Skip triggers
 is also compared, the same way, with the refresh schedules (one plan, then
 a refresh every k steps, of any population, with as many particles) at its
-FLOPs: does the gate pick the steps better than a clock? The log (``episodes.jsonl``) resumes; writes
-``table.csv``, ``table.md`` and the figure ``frontier.png``. A ``--reference`` that lacks seeds or does
-not exist yet (PETS-CEM still running beside it) only defers the report:
-the episodes run and are logged, and the same command reports once it has
+FLOPs: does the gate pick the steps better than a clock? The log
+(``episodes.jsonl``) resumes; writes ``table.csv``, ``table.md`` and the
+figure ``frontier.png``. A ``--reference`` that lacks seeds or does not
+exist yet (PETS-CEM still running beside it) only defers the report: the
+episodes run and are logged, and the same command reports once it has
 them.
 """
 from __future__ import annotations
@@ -71,19 +72,22 @@ SETTINGS = {
 """``setting: (gate spec, refresh gate spec or None[, refresh planner])``, the refresh planner :data:`CHEAP`
 unless given. N-Skip(24) keeps a plan until it is used up; with a refresh every k steps a plan never gets that old,
 so its settings plan fully once (and N-Skip(n) under a refresh at every step never replans fully either: a refresh
-restarts the plan's age). The first 15 (without the two plain gates) were fixed before any episode ran; the last two, for 4 and 8 % of
-PETS-CEM's FLOPs (a refresh of 36 and 76 candidates), after the first 15 had been seen. The six ``fsa`` settings
-refresh only where FSA (at percentile ``c`` of the checkpoint's step-0 errors) distrusts the kept plan, with a larger
-refresh; they were chosen from a pilot on another model (seeds 100-104 of an iCEM-trained Cartpole model) before any
-episode of them ran on this one, the first four for about 2 % of PETS-CEM's FLOPs, the last two for about 4 and 8 %.
-The setting that stands for graded replanning at 2 % is fixed by a rule set before those episodes: the highest mean
-reward on seeds 0-9 among the settings at <= 2 % of PETS-CEM's FLOPs. The last two (a refresh that scores more
-candidates with half the particles, for about 1.9 and 1.5 %) were added after the others' episodes on seeds 0-9 of the
-Zen 3 model had been seen (no setting was at >= 98 % there at <= 2 %), from the same pilot model; the rule then
-includes them, and the held-out seeds 10-19 confirm or not. The rule picked the 30-candidate one (seeds 0-9); the last
-two are the same method at about 4 and 8 %, added then, before they ran. ``fsa 0.9647`` and ``spread 0.1`` (full
-replans only, the thresholds of the Experiment I comparisons) put the best gates on the frontier; added last, before
-they ran on this model."""
+restarts the plan's age).
+
+They were fixed in steps, each before its episodes ran on the seed-1 model:
+
+1. the N-Skip curve and the first five refresh settings, before any episode;
+2. the 36- and 76-candidate refreshes (for 4 and 8 % of PETS-CEM's FLOPs), after step 1 had been seen;
+3. the six ``fsa`` settings, a larger refresh where FSA (at percentile ``c`` of the checkpoint's step-0 errors)
+   distrusts the kept plan, chosen from a pilot on another model (episodes 100-104 of an iCEM-trained Cartpole
+   model), four for about 2 % and two for about 4 and 8 %; with them the rule that picks the 2 % point: the highest
+   mean reward on seeds 0-9 among the settings at <= 2 % of PETS-CEM's FLOPs;
+4. the 30- and 24-candidate refreshes with 5 particles (about 1.9 and 1.5 %), after steps 1-3 had been seen on
+   seeds 0-9 of the Zen 3 model (none at >= 98 % there at <= 2 %), from the same pilot; the rule then picked the
+   30-candidate one, and the held-out seeds 10-19 confirm or not;
+5. the same method at about 4 and 8 % (66 and 146 candidates), after that pick;
+6. ``fsa 0.9647`` and ``spread 0.1``, iCEM with the Experiment I thresholds and full replans only (the best gates
+   on the frontier), last."""
 
 
 def jobs(checkpoint: str, seeds) -> list[dict]:
@@ -110,7 +114,7 @@ def scheduled(setting: str) -> bool:
 
 def particles(setting: str) -> int | None:
     """The refresh planner's particles, ``None`` where it keeps the full planner's."""
-    spec, refresh, *cheap = SETTINGS[setting]
+    cheap = SETTINGS[setting][2:]
     return {**CHEAP, **(cheap[0] if cheap else {})}.get("particles")
 
 
