@@ -260,29 +260,31 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _baseline(path: str, seeds) -> list[dict]:
+    """PETS-CEM's (``baseline``) episodes of ``seeds`` in ``path``, none if it does not exist."""
+    if not Path(path).exists():
+        return []
     return [r for r in read_jsonl(path, what="reference episodes") if r.get("spec") == "baseline" and r["seed"] in seeds]
 
 
-def missing_reference(path: str, seeds) -> list[int]:
-    """The ``seeds`` whose PETS-CEM (``baseline``) episode ``path`` lacks (all of them if it does not exist)."""
-    have = {r["seed"] for r in _baseline(path, seeds)} if Path(path).exists() else set()
-    return sorted(set(seeds) - have)
+def _missing(reference: list[dict], seeds) -> list[int]:
+    return sorted(set(seeds) - {r["seed"] for r in reference})
 
 
 def load_reference(path: str, seeds) -> list[dict]:
     """PETS-CEM's (``baseline``) episodes of ``seeds`` in ``path``; exits if one is missing."""
-    missing = missing_reference(path, seeds)
+    reference = _baseline(path, seeds)
+    missing = _missing(reference, seeds)
     if missing:
         raise SystemExit(f"{path} lacks PETS ('baseline') episodes of seeds {missing}; the episodes are logged, "
                          f"rerun once it has them to report")
-    return _baseline(path, seeds)
+    return reference
 
 
 def main(argv=None) -> list[dict]:
     args = build_parser().parse_args(argv)
     out = Path(args.out)
     seeds = list(args.seeds)
-    missing = missing_reference(args.reference, seeds)
+    missing = _missing(_baseline(args.reference, seeds), seeds)
     if missing:
         print(f"{args.reference} lacks PETS-CEM's episodes of seeds {missing}: running the episodes, "
               f"reporting once it has them")
