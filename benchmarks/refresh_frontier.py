@@ -106,6 +106,11 @@ def flops(record: dict) -> float:
     return record["plan_flops"] + record.get("refresh_flops", 0) + record["gate_flops"]
 
 
+def plan_time(record: dict) -> float:
+    """Planning seconds of an episode: full plans and refreshes."""
+    return record["plan_time"] + record.get("refresh_time", 0.0)
+
+
 def scheduled(setting: str) -> bool:
     """One plan, then a refresh every k steps (of any size): the schedule that a gated refresh must beat."""
     spec, refresh, *_ = SETTINGS[setting]
@@ -150,14 +155,14 @@ def report(records: list[dict], reference: list[dict]) -> list[dict]:
                "flops_vs_pets_cem": sum(flops(r) for r in eps) / len(eps) / pets_cem,
                "replan_rate": sum(r["replans"] for r in eps) / sum(r["steps"] for r in eps),
                "refresh_rate": sum(r.get("refreshes", 0) for r in eps) / sum(r["steps"] for r in eps),
-               "plan_time": sum(r["plan_time"] + r.get("refresh_time", 0.0) for r in eps) / len(eps)}
+               "plan_time": sum(plan_time(r) for r in eps) / len(eps)}
         if not setting.startswith("nskip"):
             cmp = paired_vs_nskip([as_rate(r) for r in eps], curve)
             row.update({k: cmp[k] for k in ("nskip_reward_mean", "diff_mean", "diff_ci_low", "diff_ci_high")})
             row["wins"] = f"{sum(d > 0 for d in cmp['diffs'])}/{len(cmp['diffs'])}"
         schedule = [as_rate(r) for r in records if scheduled(r["setting"])
-                    and particles(r["setting"]) == particles(setting)]
-        if gated(setting) and schedule:
+                    and particles(r["setting"]) == particles(setting)] if gated(setting) else []
+        if schedule:
             cmp = paired_vs_nskip([as_rate(r) for r in eps], schedule)
             row.update({"schedule_reward_mean": cmp["nskip_reward_mean"], "vs_schedule_mean": cmp["diff_mean"],
                         "vs_schedule_ci_low": cmp["diff_ci_low"], "vs_schedule_ci_high": cmp["diff_ci_high"]})
@@ -187,7 +192,7 @@ def family(setting: str) -> str:
     if refresh is None:
         return "iCEM + N-Skip" if spec.startswith("nskip") else "iCEM + a gate"
     if gated(setting):
-        return "a refresh where FSA distrusts the plan"
+        return f"a refresh where {refresh.split(':')[0].upper()} distrusts the plan"
     if not spec.startswith("nskip"):
         return f"{spec.split(':')[0].capitalize()} replans, refreshes between"
     return "one plan, then a refresh every k steps" + (f" ({particles(setting)} particles)" if particles(setting) else "")

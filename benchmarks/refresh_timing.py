@@ -48,7 +48,7 @@ def main(argv=None) -> dict[str, dict]:
         for setting in args.settings:
             r = run_episode(jobs[setting, seed])
             episodes.append({"setting": setting, "seed": seed, "reward": r["reward"], "flops": rf.flops(r),
-                             "plan_time": r["plan_time"] + r.get("refresh_time", 0.0)})
+                             "plan_time": rf.plan_time(r)})
     summary = {}
     for setting in args.settings:
         eps = [e for e in episodes if e["setting"] == setting]
