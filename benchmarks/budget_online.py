@@ -22,8 +22,9 @@ task's rows of ``--csv``:
   ``--burn-in`` planner episodes, over every seed;
 * ``seeds``: the method's seeds with a finished run; the comparisons with
   PETS (``reward_ratio``, ``flops_ratio``, ``wall_ratio``, ``headroom``)
-  use those of them that PETS ran too, the one with N-Skip those that
-  N-Skip ran;
+  use those of them that PETS ran too (left empty where PETS ran none of
+  them, as on held-out seeds that only N-Skip and the gates ran; then
+  ``--episodes`` is required), the one with N-Skip those that N-Skip ran;
 * ``reward_ratio``: the mean over seeds of the best episode, over PETS'
   (for costs, PETS' over the method's: higher is better);
 * ``diff_vs_nskip``, ``diff_ci_low``, ``diff_ci_high``: the paired mean
@@ -109,23 +110,26 @@ def read_methods(roots: list[Path]) -> dict[str, dict[int, dict]]:
 def row_of(task: str, label: str, runs: dict[int, dict], methods: dict, episodes: int, burn_in: int,
            split: int) -> dict:
     target = target_of(label)
-    base = methods["Baseline"]
+    base = methods.get("Baseline", {})
     finished = sorted(s for s in runs if len(runs[s]["rows"]) > episodes)
     seeds = [s for s in finished if s in base and len(base[s]["rows"]) > episodes]
     rows = {s: runs[s]["rows"][: episodes + 1] for s in finished}
     base_rows = {s: base[s]["rows"][: episodes + 1] for s in seeds}
     rates = [r["replans"] / r["steps"] for s in finished for r in rows[s][1:]]
     late = [r["replans"] / r["steps"] for s in finished for r in rows[s][1 + burn_in:]]
-    best = float(np.mean([max(r["episode_reward"] for r in rows[s][1:]) for s in seeds]))
-    base_best = float(np.mean([max(r["episode_reward"] for r in base_rows[s][1:]) for s in seeds]))
+    best_of = lambda rr, ss: float(np.mean([max(r["episode_reward"] for r in rr[s][1:]) for s in ss]))  # noqa: E731
     flops = lambda rr: sum(r["plan_flops"] + r["gate_flops"] for r in rr[1:])  # noqa: E731
     wall = lambda rr: sum(r["iteration_time"] for r in rr)  # noqa: E731
     out = {"task": task, "method": label, "target_rate": "" if target is None else target, "seeds": len(finished),
            "replan_rate": float(np.mean(rates)),
            "rate_err_max": "" if target is None else max(abs(x - target) for x in late),
-           "reward_ratio": relative_reward(best, base_best), "best_reward": best,
-           "flops_ratio": float(np.mean([flops(rows[s]) for s in seeds]) / np.mean([flops(base_rows[s]) for s in seeds])),
-           "wall_ratio": float(np.mean([wall(rows[s]) for s in seeds]) / np.mean([wall(base_rows[s]) for s in seeds]))}
+           "best_reward": best_of(rows, seeds or finished), "reward_ratio": "", "flops_ratio": "", "wall_ratio": ""}
+    if seeds:
+        out.update(reward_ratio=relative_reward(out["best_reward"], best_of(base_rows, seeds)),
+                   flops_ratio=float(np.mean([flops(rows[s]) for s in seeds])
+                                     / np.mean([flops(base_rows[s]) for s in seeds])),
+                   wall_ratio=float(np.mean([wall(rows[s]) for s in seeds])
+                                    / np.mean([wall(base_rows[s]) for s in seeds])))
     early_late = [(d[:split], d[split:]) for s in finished for k, d in runs[s]["replanned"].items()
                   if burn_in < k <= episodes and d]
     out["early_rate"] = (float(np.mean([e.count("1") / len(e) for e, _ in early_late])) if early_late else "")
@@ -135,7 +139,7 @@ def row_of(task: str, label: str, runs: dict[int, dict], methods: dict, episodes
                 "headroom_ci_low", "headroom_ci_high"):
         out[key] = ""
     first = episodes // 2 + 1
-    if _NSKIP.fullmatch(label):
+    if _NSKIP.fullmatch(label) and seeds:
         headroom = paired_episodes(base_rows, {s: rows[s] for s in seeds}, first=first)
         out.update(headroom=headroom["diff_mean"], headroom_ci_low=headroom["diff_ci_low"],
                    headroom_ci_high=headroom["diff_ci_high"])
@@ -162,8 +166,8 @@ def markdown(rows: list[dict], episodes: int, split: int) -> str:
         seeds = "" if r["seed_ci_low"] == "" else f"[{r['seed_ci_low']:+.2f}, {r['seed_ci_high']:+.2f}]"
         phases = "" if r["early_rate"] == "" else f"{r['early_rate']:.2f} / {r['late_rate']:.2f}"
         lines.append(f"| {r['method']} | {fmt(r['target_rate'], 'g')} | {r['seeds']} | {r['replan_rate']:.3f} | "
-                     f"{fmt(r['rate_err_max'], '.3f')} | {r['reward_ratio']:.3f} | {diff} | {seeds} | "
-                     f"{r['flops_ratio']:.3f} | {r['wall_ratio']:.3f} | {phases} |")
+                     f"{fmt(r['rate_err_max'], '.3f')} | {fmt(r['reward_ratio'], '.3f')} | {diff} | {seeds} | "
+                     f"{fmt(r['flops_ratio'], '.3f')} | {fmt(r['wall_ratio'], '.3f')} | {phases} |")
     headroom = [r for r in rows if r["headroom"] != ""]
     if headroom:
         lines += ["", f"PETS above N-Skip, episodes {episodes // 2 + 1}-{episodes} (what a gate at that rate wins "
@@ -223,8 +227,8 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv=None) -> list[dict]:
     args = build_parser().parse_args(argv)
     methods = read_methods([Path(r) for r in args.runs])
-    if "Baseline" not in methods:
-        raise SystemExit(f"no Baseline (PETS) runs in {args.runs}")
+    if "Baseline" not in methods and args.episodes is None:
+        raise SystemExit(f"no Baseline (PETS) runs in {args.runs}: give --episodes (the PETS columns stay empty)")
     episodes = args.episodes or min(len(m["rows"]) for m in methods["Baseline"].values()) - 1
     labels = args.methods or list(methods)
     unknown = sorted(set(labels) - set(methods))
@@ -238,7 +242,7 @@ def main(argv=None) -> list[dict]:
     (out / "provenance.json").write_text(json.dumps(provenance(), indent=2) + "\n")
     if args.keep_runs:
         for label in dict.fromkeys([*labels, "Baseline"]):
-            for record in methods[label].values():
+            for record in methods.get(label, {}).values():
                 run = record["path"]
                 target = out / "runs" / label / run.name
                 if target.resolve() == run.resolve() or len(record["rows"]) <= episodes:

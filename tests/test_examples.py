@@ -282,6 +282,18 @@ def test_budget_online_compares_budgets_with_nskip_and_pets(tmp_path, capsys):
     assert alone["rate_err_max"] == budget["rate_err_max"]
     ratio = relative_reward(best(methods[label][0]), best(methods["Baseline"][0]))
     assert alone["reward_ratio"] == pytest.approx(ratio)
+    held_out = tmp_path / "held_out"  # seeds that only N-Skip and the budget ran: no PETS columns
+    for label in ("NSKIP2", label):
+        shutil.copytree(tmp_path / "runs" / label, held_out / label)
+    with pytest.raises(SystemExit, match="--episodes"):
+        bench.main(["--runs", str(held_out), "--task", "t", "--out", str(tmp_path / "held_out_report")])
+    alone = {r["method"]: r for r in bench.main(["--runs", str(held_out), "--task", "t", "--episodes", "4",
+                                                   "--out", str(tmp_path / "held_out_report"), "--burn-in", "1",
+                                                   "--split", "10"])}
+    gated = alone[label]
+    assert gated["diff_vs_nskip"] == budget["diff_vs_nskip"] and gated["rate_err_max"] == budget["rate_err_max"]
+    assert gated["reward_ratio"] == gated["flops_ratio"] == alone["NSKIP2"]["headroom"] == ""
+    assert gated["best_reward"] == pytest.approx((best(methods[label][0]) + best(methods[label][1])) / 2)
     more = tmp_path / "more"  # seeds run later elsewhere join the method; of a seed in both, the longest run counts
     for label, seed in (("NSKIP2", "seed1"), ("NSKIP2", "seed0"), ("Baseline", "seed1"), ("Baseline", "seed0")):
         shutil.copytree(tmp_path / "runs" / label / seed, more / label / ("seed7" if seed == "seed1" else seed))
