@@ -283,8 +283,8 @@ def test_budget_online_compares_budgets_with_nskip_and_pets(tmp_path, capsys):
     ratio = relative_reward(best(methods[label][0]), best(methods["Baseline"][0]))
     assert alone["reward_ratio"] == pytest.approx(ratio)
     held_out = tmp_path / "held_out"  # seeds that only N-Skip and the budget ran: no PETS columns
-    for label in ("NSKIP2", label):
-        shutil.copytree(tmp_path / "runs" / label, held_out / label)
+    for name in ("NSKIP2", label):
+        shutil.copytree(tmp_path / "runs" / name, held_out / name)
     with pytest.raises(SystemExit, match="--episodes"):
         bench.main(["--runs", str(held_out), "--task", "t", "--out", str(tmp_path / "held_out_report")])
     alone = {r["method"]: r for r in bench.main(["--runs", str(held_out), "--task", "t", "--episodes", "4",
