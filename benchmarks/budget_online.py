@@ -125,11 +125,11 @@ def row_of(task: str, label: str, runs: dict[int, dict], methods: dict, episodes
            "rate_err_max": "" if target is None else max(abs(x - target) for x in late),
            "best_reward": best_of(rows, seeds or finished), "reward_ratio": "", "flops_ratio": "", "wall_ratio": ""}
     if seeds:
+        def over_pets(total) -> float:
+            return float(np.mean([total(rows[s]) for s in seeds]) / np.mean([total(base_rows[s]) for s in seeds]))
+
         out.update(reward_ratio=relative_reward(out["best_reward"], best_of(base_rows, seeds)),
-                   flops_ratio=float(np.mean([flops(rows[s]) for s in seeds])
-                                     / np.mean([flops(base_rows[s]) for s in seeds])),
-                   wall_ratio=float(np.mean([wall(rows[s]) for s in seeds])
-                                    / np.mean([wall(base_rows[s]) for s in seeds])))
+                   flops_ratio=over_pets(flops), wall_ratio=over_pets(wall))
     early_late = [(d[:split], d[split:]) for s in finished for k, d in runs[s]["replanned"].items()
                   if burn_in < k <= episodes and d]
     out["early_rate"] = (float(np.mean([e.count("1") / len(e) for e, _ in early_late])) if early_late else "")
