@@ -9,7 +9,9 @@ gate ("baseline" is PETS). --set replaces preset fields, e.g. --set epochs=2
 population=200. Runs live in <out>/<gate label>/seed<k>/ and checkpoint after
 every episode; finished runs are logged to <out>/runs.jsonl. Rerunning the
 command skips the finished runs and continues the interrupted ones from their
-last episode; with a larger --episodes it extends them. Then
+last episode; with a larger --episodes it extends them (--stage 2: two
+episodes of every run at a time, so that a stopped call leaves them level).
+Then
 
     python examples/exp2_report.py --runs runs/exp2_cartpole
 
@@ -31,7 +33,8 @@ def main(argv=None):
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     args = exp2_arguments(parser).parse_args(argv)
     result = run_exp2(args.task, args.gates, args.seeds, preset=args.preset, episodes=args.episodes, out=args.out,
-                      overrides=parse_overrides(args.sets, PRESET_FIELDS), runner=SweepRunner.from_args(args))
+                      overrides=parse_overrides(args.sets, PRESET_FIELDS), runner=SweepRunner.from_args(args),
+                      device=args.device, stage=args.stage)
     print(f"done; report with: python examples/exp2_report.py --runs {result.out}")
 
 

@@ -193,6 +193,36 @@ def test_exp2_resumes_a_run_mid_way_and_extends_it(exp2_runs, tmp_path):
     assert len(read_jsonl(out / "runs.jsonl")) == 3 and result.records[0]["episodes"] == 2
 
 
+def test_exp2_in_stages_levels_the_runs_and_reports_the_last_finished_stage(exp2_runs, tmp_path, monkeypatch):
+    out = tmp_path / "runs"
+    shutil.copytree(exp2_runs.out, out)
+    ran, job = [], exp2.exp2_job
+
+    def logged(spec):
+        if (spec["label"], spec["episodes"]) == ("NSKIP2", 3):
+            raise KeyboardInterrupt  # the call is stopped in its second stage
+        ran.append((spec["label"], spec["episodes"]))
+        return job(spec)
+
+    monkeypatch.setattr(exp2, "exp2_job", logged)
+    with pytest.raises(KeyboardInterrupt):
+        run_exp2("test_point1d", ["baseline", "nskip:n=2"], [0], episodes=3, out=out, overrides={"epochs": 2},
+                 stage=1)
+    assert ran == [("Baseline", 2), ("NSKIP2", 2), ("Baseline", 3)]  # every run to 2 before any to 3
+    assert json.loads((out / "experiment.json").read_text())["episodes"] == 2  # the last stage both finished
+    assert exp2_report(out, tmp_path / "report").markdown.startswith("test_point1d, preset cpu, epochs=2, 2 planner ")
+    monkeypatch.setattr(exp2, "exp2_job", job)
+    result = run_exp2("test_point1d", ["baseline", "nskip:n=2"], [0], episodes=3, out=out, overrides={"epochs": 2},
+                      stage=2)  # both runs have 2: one stage, to 3
+    assert [(r["label"], r["episodes"]) for r in result.records] == [("Baseline", 3), ("NSKIP2", 3)]
+    assert json.loads((out / "experiment.json").read_text())["episodes"] == 3
+    straight = tmp_path / "straight"
+    shutil.copytree(exp2_runs.out, straight)
+    run_exp2("test_point1d", ["nskip:n=2"], [0], episodes=3, out=straight, overrides={"epochs": 2})
+    assert [r.split(",")[:6] for r in (out / "NSKIP2" / "seed0" / "metrics.csv").read_text().splitlines()] == [
+        r.split(",")[:6] for r in (straight / "NSKIP2" / "seed0" / "metrics.csv").read_text().splitlines()]
+
+
 def test_exp2_report_names_the_missing_runs(exp2_runs, tmp_path, examples):
     out = tmp_path / "runs"
     shutil.copytree(exp2_runs.out, out)
@@ -236,6 +266,8 @@ def test_run_exp2_refuses_bad_input(exp2_runs, tmp_path):
         run(gates=["nope:x=1"])
     with pytest.raises(ValueError, match="episodes must be an integer >= 1, got 0"):
         run(episodes=0)
+    with pytest.raises(ValueError, match=r"stage must be an integer >= 1 \(planner episodes per stage\), got 0"):
+        run(stage=0)
     with pytest.raises(ValueError, match=r"another setting \(overrides: \{'epochs': 2\} there, \{\} now\)"):
         run(out=exp2_runs.out)
 

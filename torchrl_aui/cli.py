@@ -115,6 +115,9 @@ def exp2_arguments(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
     _sets(p, PRESET_FIELDS, "preset fields")
     p.add_argument("--out", default="runs/exp2", help="runs go to <out>/<gate label>/seed<k>")
     p.add_argument("--device", default="cpu", help="where the runs train and plan, e.g. cuda (default cpu)")
+    p.add_argument("--stage", type=int, default=None, metavar="EPISODES",
+                   help="advance every run this many planner episodes before any goes on, so that a stopped "
+                        "call leaves the runs level (default: each run to --episodes in turn)")
     SweepRunner.add_arguments(p)
     return p
 
@@ -221,7 +224,7 @@ def _exp1(args) -> None:
 def _exp2(args) -> None:
     result = run_exp2(args.task, args.gates, args.seeds, preset=args.preset, episodes=args.episodes, out=args.out,
                       overrides=parse_overrides(args.sets, PRESET_FIELDS), runner=SweepRunner.from_args(args),
-                      device=args.device)
+                      device=args.device, stage=args.stage)
     print(f"done; report with: torchrl-aui report --runs {result.out}")
 
 

@@ -36,7 +36,8 @@ from .paper_online import PAPER_ONLINE_COLUMNS, paper_online_row
 from .sweep import SweepRunner
 
 __all__ = ["DEFAULT_GATES", "RUNS_KEY", "RUNS_SCHEMA", "EXP2_REPORT_COLUMNS", "Exp2Result", "Exp2Report", "run_exp2",
-           "exp2_job", "read_runs", "read_metrics", "exp2_table", "exp2_markdown", "plot_exp2", "exp2_report"]
+           "stage_targets", "exp2_job", "read_runs", "read_metrics", "exp2_table", "exp2_markdown", "plot_exp2",
+           "exp2_report"]
 
 DEFAULT_GATES = ("baseline", "nskip:n=3", "nskip:n=4", "fut:beta=4,lookahead=1", "bicho:beta=8,lookahead=10")
 """The gates of the paper's Cartpole block (``baseline`` is PETS)."""
@@ -136,14 +137,22 @@ def _check_same_setting(path: Path, experiment: dict) -> None:
 
 def run_exp2(task: str, gates: Sequence[str], seeds: Sequence[int], *, preset: str = "cpu", episodes: int = 15,
              out: str | os.PathLike, overrides: Mapping[str, Any] | None = None,
-             runner: SweepRunner | None = None, device="cpu") -> Exp2Result:
+             runner: SweepRunner | None = None, device="cpu", stage: int | None = None) -> Exp2Result:
     """Experiment II: one online training run from scratch per (gate spec, seed), resumable.
 
     Every run is :func:`~torchrl_aui.training.train` with ``resume=True``,
     ``episodes`` planner episodes after the random one, the preset with
     ``overrides``, and the gate; it writes ``metrics.csv``, the csv logger's
     files and ``checkpoint.pt`` to ``<out>/<gate label>/seed<k>/``.
-    ``experiment.json`` describes the call for :func:`exp2_report`.
+    ``experiment.json`` describes the call for :func:`exp2_report`, with
+    the planner episodes of the last stage every run finished.
+
+    With ``stage=k`` the runs advance in stages of ``k`` planner episodes
+    (counted from the fewest any run has), every run finishing a stage
+    before any starts the next: a call stopped part-way leaves all runs
+    within one stage of each other, and the report reads the last stage
+    they all finished. Without it, the runs go one after another, each to
+    ``episodes``.
 
     Args:
         task: a registered task name.
@@ -157,13 +166,14 @@ def run_exp2(task: str, gates: Sequence[str], seeds: Sequence[int], *, preset: s
             With ``runner.progress`` a line is printed per finished run.
         device: where each run trains and plans (the job field ``"device"``,
             e.g. ``"cuda"``); a run resumes only on the device it started on.
+        stage: planner episodes per stage, at least 1; default one stage.
 
     Returns:
-        An :class:`Exp2Result`.
+        An :class:`Exp2Result`, of the last stage.
 
     Raises:
         KeyError: an unknown task, preset or gate name.
-        TypeError, ValueError: bad gates, seeds, episodes or overrides (the
+        TypeError, ValueError: bad gates, seeds, episodes, stage or overrides (the
             message names the value and what is accepted), or ``out`` holding
             runs of another task, preset or overrides.
         torchrl_aui.experiments.JobError: a run failed; the finished ones stay logged.
@@ -171,32 +181,70 @@ def run_exp2(task: str, gates: Sequence[str], seeds: Sequence[int], *, preset: s
     methods, seeds = check_gate_specs(gates), check_seeds(seeds)
     if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes < 1:
         raise ValueError(f"episodes must be an integer >= 1, got {episodes!r}")
+    if stage is not None and (isinstance(stage, bool) or not isinstance(stage, int) or stage < 1):
+        raise ValueError(f"stage must be an integer >= 1 (planner episodes per stage), got {stage!r}")
     experiment = {"task": task, "preset": preset, "episodes": episodes, "seeds": seeds, "methods": methods,
                   "overrides": _overrides(task, preset, overrides)}
     out = Path(out)
     with FolderLock(out, "exp2") as lock:
-        return _run_exp2(task, preset, episodes, seeds, methods, experiment, out, runner, device, lock)
+        return _run_exp2(task, preset, episodes, seeds, methods, experiment, out, runner, device, lock, stage)
 
 
 def _run_exp2(task: str, preset: str, episodes: int, seeds: list[int], methods: dict, experiment: dict, out: Path,
-              runner: SweepRunner | None, device, lock: FolderLock) -> Exp2Result:
+              runner: SweepRunner | None, device, lock: FolderLock, stage: int | None) -> Exp2Result:
     """:func:`run_exp2` once it holds ``out``; each run's folder is held by its own job."""
     _check_same_setting(out / "experiment.json", experiment)
-    (out / "experiment.json").write_text(json.dumps(experiment, indent=2))
-    jobs = [{"task": task, "preset": preset, "episodes": episodes, "seed": seed, "gate": spec, "label": label,
-             "out_dir": str(_run_dir(out, label, seed)), "overrides": experiment["overrides"], **device_field(device)}
-            for label, spec in methods.items() for seed in seeds]
+    dirs = {(label, seed): _run_dir(out, label, seed) for label in methods for seed in seeds}
+    done = min(_planner_episodes(d) for d in dirs.values())
+    targets = stage_targets(done, episodes, stage)
+    (out / "experiment.json").write_text(json.dumps({**experiment, "episodes": min(done, episodes) or targets[0]},
+                                                    indent=2))
     runner = SweepRunner() if runner is None else runner
 
     def summary(job, r):
         from tqdm.auto import tqdm
 
-        tqdm.write(f"{r['label']} seed {r['seed']}: best {r['best']:.1f}, replan {r['replan_rate']:.0%}, "
-                   f"{r['wall']:.0f} s")
+        tqdm.write(f"{r['label']} seed {r['seed']}: {r['episodes']} planner episodes, best {r['best']:.1f}, "
+                   f"replan {r['replan_rate']:.0%}, {r['wall']:.0f} s")
 
-    records = runner.run(exp2_job, jobs, out / "runs.jsonl", key=RUNS_KEY, schema=RUNS_SCHEMA, guard=lock.check,
-                         on_result=summary if runner.progress else None, desc=f"exp2 runs ({task})")
+    desc = f"exp2 runs ({task})"
+    for n, target in enumerate(targets, 1):
+        jobs = [{"task": task, "preset": preset, "episodes": target, "seed": seed, "gate": methods[label],
+                 "label": label, "out_dir": str(path), "overrides": experiment["overrides"], **device_field(device)}
+                for (label, seed), path in dirs.items()]
+        records = runner.run(exp2_job, jobs, out / "runs.jsonl", key=RUNS_KEY, schema=RUNS_SCHEMA, guard=lock.check,
+                             on_result=summary if runner.progress else None,
+                             desc=desc if len(targets) == 1 else f"{desc}, stage {n}/{len(targets)}: {target} episodes")
+        (out / "experiment.json").write_text(json.dumps({**experiment, "episodes": target}, indent=2))
     return Exp2Result(out, experiment, records)
+
+
+def stage_targets(done: int, episodes: int, stage: int | None) -> list[int]:
+    """The planner episodes each stage of :func:`run_exp2` ends at.
+
+    Args:
+        done: planner episodes every run has already.
+        episodes: the last stage's end.
+        stage: planner episodes per stage; ``None``: one stage.
+
+    Examples:
+        >>> stage_targets(7, 20, 3)
+        [10, 13, 16, 19, 20]
+        >>> stage_targets(0, 5, None), stage_targets(9, 5, 2)
+        ([5], [5])
+    """
+    if stage is None or done >= episodes:
+        return [episodes]
+    return [*range(done + stage, episodes, stage), episodes]
+
+
+def _planner_episodes(run_dir: Path) -> int:
+    """Planner episodes a run's ``metrics.csv`` holds (its first row is the random episode); 0 without one."""
+    path = run_dir / "metrics.csv"
+    if not path.exists():
+        return 0
+    with open(path) as f:
+        return max(sum(1 for line in f if line.strip()) - 2, 0)
 
 
 # ------------------------------------------------------------------------------- the report
