@@ -26,7 +26,8 @@ def main(argv=None):
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     args = exp1_arguments(parser).parse_args(argv)
     result = run_exp1(args.checkpoint, args.gates, args.seeds, out=args.out, planner=parse_overrides(args.sets, PLANNER_FIELDS),
-                      runner=SweepRunner.from_args(args), video_seeds=args.video)
+                      runner=SweepRunner.from_args(args), video_seeds=args.video, device=args.device,
+                      burn_in=args.burn_in)
     print(next(path for path in result.paths if path.name == "table.md").read_text())
     return result
 

@@ -25,7 +25,7 @@ def main(argv=None):
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     args = report_arguments(parser).parse_args(argv)
     try:
-        report = exp2_report(args.runs, args.out, baseline=args.baseline)
+        report = exp2_report(args.runs, args.out, baseline=args.baseline, keep_runs=args.keep_runs)
     except MissingRunsError as err:
         sys.exit(f"exp2_report: {err}")
     print(report.markdown, end="")

@@ -26,6 +26,19 @@ def table(path: Path) -> list[dict]:
     return [{k: v for k, v in row.items() if k != "wall [s]"} for row in csv.DictReader(open(path))]
 
 
+@pytest.mark.parametrize("script, command", [("exp1", "exp1"), ("exp2", "exp2"), ("calibrate", "calibrate"),
+                                             ("exp2_report", "report")])
+def test_an_example_script_uses_every_flag_its_command_takes(script, command):
+    import argparse
+
+    from torchrl_aui.experiments import SweepRunner
+
+    runner_flags = {a.dest for a in SweepRunner.add_arguments(argparse.ArgumentParser())._actions}
+    flags = {a.dest for a in COMMANDS[command][0](argparse.ArgumentParser())._actions} - runner_flags
+    source = (ROOT / "examples" / f"{script}.py").read_text()
+    assert sorted(f for f in flags if f"args.{f}" not in source) == []
+
+
 @pytest.mark.parametrize("name", list(COMMANDS))
 def test_every_subcommand_help_shows_an_example(name, capsys):
     with pytest.raises(SystemExit) as info:
