@@ -7,7 +7,8 @@
 ``<out>/<gate label>/seed<k>/``; it checkpoints after every episode and
 resumes from there, and the runner logs each finished run to
 ``<out>/runs.jsonl``, so a rerun skips the finished runs and continues the
-interrupted ones mid-run. :func:`exp2_report` reads the runs' ``metrics.csv``
+interrupted ones mid-run; in stages (``stage``) the runs advance level, a
+few episodes each at a time. :func:`exp2_report` reads the runs' ``metrics.csv``
 back and writes the table (beside the paper's numbers,
 :mod:`~torchrl_aui.experiments.paper_online`) and the figure; it refuses an
 incomplete set of runs and names what is missing.
