@@ -1,6 +1,7 @@
 """The torchrl-aui command: one spelling of the shared flags, the same results as the library, a new gate end to end."""
 from __future__ import annotations
 
+import argparse
 import csv
 import json
 import os
@@ -13,7 +14,7 @@ import pytest
 import torch
 
 from torchrl_aui.cli import COMMANDS, build_parser, main
-from torchrl_aui.experiments import run_exp1
+from torchrl_aui.experiments import SweepRunner, run_exp1
 from torchrl_aui.gates import GATES, ReplanGate, register_gate
 
 TESTS = str(Path(__file__).resolve().parent)
@@ -29,10 +30,6 @@ def table(path: Path) -> list[dict]:
 @pytest.mark.parametrize("script, command", [("exp1", "exp1"), ("exp2", "exp2"), ("calibrate", "calibrate"),
                                              ("exp2_report", "report")])
 def test_an_example_script_uses_every_flag_its_command_takes(script, command):
-    import argparse
-
-    from torchrl_aui.experiments import SweepRunner
-
     runner_flags = {a.dest for a in SweepRunner.add_arguments(argparse.ArgumentParser())._actions}
     flags = {a.dest for a in COMMANDS[command][0](argparse.ArgumentParser())._actions} - runner_flags
     source = (ROOT / "examples" / f"{script}.py").read_text()

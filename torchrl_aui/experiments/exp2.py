@@ -196,7 +196,7 @@ def _run_exp2(task: str, preset: str, episodes: int, seeds: list[int], methods: 
     """:func:`run_exp2` once it holds ``out``; each run's folder is held by its own job."""
     _check_same_setting(out / "experiment.json", experiment)
     dirs = {(label, seed): _run_dir(out, label, seed) for label in methods for seed in seeds}
-    done = min(_planner_episodes(d) for d in dirs.values())
+    done = min(max(len(_run_rows(d)) - 1, 0) for d in dirs.values())
     targets = stage_targets(done, episodes, stage)
     (out / "experiment.json").write_text(json.dumps({**experiment, "episodes": min(done, episodes) or targets[0]},
                                                     indent=2))
@@ -239,13 +239,10 @@ def stage_targets(done: int, episodes: int, stage: int | None) -> list[int]:
     return [*range(done + stage, episodes, stage), episodes]
 
 
-def _planner_episodes(run_dir: Path) -> int:
-    """Planner episodes a run's ``metrics.csv`` holds (its first row is the random episode); 0 without one."""
+def _run_rows(run_dir: Path) -> list[dict[str, float]]:
+    """A run's ``metrics.csv`` rows (the first is the random episode); none before its first episode."""
     path = run_dir / "metrics.csv"
-    if not path.exists():
-        return 0
-    with open(path) as f:
-        return max(sum(1 for line in f if line.strip()) - 2, 0)
+    return read_metrics(path) if path.exists() else []
 
 
 # ------------------------------------------------------------------------------- the report
@@ -269,8 +266,7 @@ def read_runs(root: str | os.PathLike, methods: Sequence[str], seeds: Sequence[i
     for label in methods:
         runs[label] = {}
         for seed in seeds:
-            path = _run_dir(root, label, seed) / "metrics.csv"
-            rows = read_metrics(path) if path.exists() else []
+            rows = _run_rows(_run_dir(root, label, seed))
             if len(rows) < episodes + 1:
                 missing.append(f"{label} seed {seed} ({max(len(rows) - 1, 0)}/{episodes} planner episodes)")
             runs[label][seed] = rows[: episodes + 1]
