@@ -1,9 +1,14 @@
 """Reward per step against the age of the plan acted on: where a kept plan stops paying, and who acts on old plans.
 
     python benchmarks/plan_age.py --episodes runs/hc_exp1/episodes.jsonl --out docs/results/halfcheetah/plan_age
+    python benchmarks/plan_age.py --runs runs/hc_exp2 --from-episode 7 --to-episode 13 --out runs/hc_exp2/plan_age
 
 Reads the scored episodes of an Experiment I log (``torchrl-aui exp1`` or
-``compare``: each record's ``replanned`` marks and per-step ``rewards``).
+``compare``: each record's ``replanned`` marks and per-step ``rewards``),
+or with ``--runs`` the planner episodes of online runs (``torchrl-aui
+exp2``'s ``<runs>/<method>/seed<k>/``, or ``train``'s ``<runs>/seed<k>/``):
+each run's ``decisions.jsonl`` marks and the rewards of the real steps in
+its ``checkpoint.pt`` buffer.
 A step's plan age is the number of steps since the plan it acts on was
 made: 0 on a replanning step, 1 on the next kept step, and so on. For every
 method (label), over all its seeds:
@@ -28,8 +33,11 @@ from pathlib import Path
 
 import matplotlib
 
+from torchrl_aui.experiments import read_metrics
 from torchrl_aui.experiments.exp1 import plan_ages
 from torchrl_aui.io import read_jsonl
+from torchrl_aui.training import load_checkpoint
+from torchrl_aui.training.checkpoint import td_from_plain
 from torchrl_aui.viz.style import new_figure, save_figure
 from torchrl_aui.viz.tables import markdown_table
 
@@ -45,6 +53,38 @@ def acting_ages(replanned: str) -> list[int]:
         [0, 1, 2, 0, 1, 0, 1]
     """
     return [0 if flag == "1" else age for flag, age in zip(replanned, plan_ages(replanned))]
+
+
+def run_records(runs: Path, first: int = 1, last: int | None = None) -> list[dict]:
+    """Records as :func:`by_method` reads them, of planner episodes ``first..last`` of every run under ``runs``.
+
+    A run is a folder with ``metrics.csv``, ``decisions.jsonl`` and
+    ``checkpoint.pt``: ``runs/<label>/seed<k>`` (label: the method's folder)
+    or ``runs/seed<k>`` (label: the folder ``runs``). The checkpoint's buffer
+    holds the real steps of every episode in order, ``steps`` of each
+    metrics row; episodes past the checkpoint or past ``last`` are left out.
+    """
+    records = []
+    for metrics in sorted(runs.glob("seed*/metrics.csv")) + sorted(runs.glob("*/seed*/metrics.csv")):
+        run = metrics.parent
+        label = (runs if run.parent == runs else run.parent).name
+        marks = {d["iteration"]: d["replanned"] for d in read_jsonl(run / "decisions.jsonl", what="decisions log")}
+        rewards = td_from_plain(load_checkpoint(run / "checkpoint.pt")["buffer"])["next", "reward"].reshape(-1)
+        start = 0
+        for row in read_metrics(metrics):
+            iteration, steps = int(row["iteration"]), int(row["steps"])
+            end = start + steps
+            if end > rewards.numel() or (last is not None and iteration > last):
+                break
+            if iteration >= max(first, 1):
+                if len(marks.get(iteration, "")) != steps:
+                    raise SystemExit(f"{run}: decisions.jsonl has no {steps} marks for iteration {iteration}")
+                step_rewards = rewards[start:end].tolist()
+                records.append({"label": label, "seed": int(run.name.removeprefix("seed")), "reward": sum(step_rewards),
+                                "steps": steps, "replans": marks[iteration].count("1"),
+                                "replanned": marks[iteration], "rewards": step_rewards})
+            start = end
+    return records
 
 
 def by_method(records: list[dict], bins=BINS) -> list[dict]:
@@ -112,7 +152,11 @@ def plot(rows: list[dict], path: Path, min_steps: int) -> Path:
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--episodes", required=True, help="an Experiment I log (episodes.jsonl)")
+    source = p.add_mutually_exclusive_group(required=True)
+    source.add_argument("--episodes", help="an Experiment I log (episodes.jsonl)")
+    source.add_argument("--runs", help="a folder of online runs (torchrl-aui exp2 --out, or train --out)")
+    p.add_argument("--from-episode", type=int, default=1, help="with --runs: the first planner episode read")
+    p.add_argument("--to-episode", type=int, default=None, help="with --runs: the last planner episode read")
     p.add_argument("--labels", nargs="+", default=None, help="methods to report, in this order (default: all)")
     p.add_argument("--bins", nargs="+", type=int, default=list(BINS), help="lower edges of the age bins")
     p.add_argument("--min-steps", type=int, default=20, help="ages seen fewer times are left out of the figure")
@@ -124,16 +168,21 @@ def main(argv=None) -> list[dict]:
     args = build_parser().parse_args(argv)
     if 0 not in args.bins:
         raise SystemExit(f"--bins must start at 0, got {args.bins}")
-    records = read_jsonl(args.episodes, what="Experiment I log")
+    if args.runs is not None:
+        source = args.runs
+        records = run_records(Path(args.runs), args.from_episode, args.to_episode)
+    else:
+        source = args.episodes
+        records = read_jsonl(args.episodes, what="Experiment I log")
     rows = by_method(records, args.bins)
     if args.labels:
         found = {r["label"]: r for r in rows}
         missing = [label for label in args.labels if label not in found]
         if missing:
-            raise SystemExit(f"no episodes with per-step marks of {missing} in {args.episodes}; found {sorted(found)}")
+            raise SystemExit(f"no episodes with per-step marks of {missing} in {source}; found {sorted(found)}")
         rows = [found[label] for label in args.labels]
     if not rows:
-        raise SystemExit(f"no episode of {args.episodes} has per-step replanning marks and rewards")
+        raise SystemExit(f"no episode of {source} has per-step replanning marks and rewards")
     edges, names = sorted(args.bins), bin_names(args.bins)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)

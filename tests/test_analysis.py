@@ -241,3 +241,27 @@ def test_plan_age_bins_steps_and_rewards_by_the_age_of_the_plan_acted_on(tmp_pat
     assert (tmp_path / "out" / "plan_age.png").stat().st_size > 0
     with pytest.raises(SystemExit, match="no episodes with per-step marks"):
         bench.main(["--episodes", str(tmp_path / "episodes.jsonl"), "--out", str(tmp_path / "o"), "--labels", "X"])
+
+
+def test_plan_age_reads_online_runs_from_their_decisions_and_checkpoint_buffers(tmp_path):
+    from torchrl_aui.experiments import read_metrics
+    from torchrl_aui.training import train
+
+    bench = load_script("benchmarks", "plan_age")
+    for label, gate in (("NSKIP1", "nskip:n=1"), ("Baseline", "baseline")):
+        train("test_point1d", "cpu", out_dir=tmp_path / "exp2" / label / "seed0", episodes=3, seed=0, gate=gate,
+              progress=False, logger=None)
+    rows = bench.main(["--runs", str(tmp_path / "exp2"), "--from-episode", "2", "--out", str(tmp_path / "out"),
+                       "--labels", "NSKIP1", "Baseline"])
+    nskip, pets = rows
+    metrics = read_metrics(tmp_path / "exp2" / "NSKIP1" / "seed0" / "metrics.csv")
+    assert (nskip["seeds"], nskip["longest"], nskip["share_0"]) == (1, 2, 1.0)
+    assert nskip["replan_rate"] == pytest.approx(0.5, abs=0.02) and pets["replan_rate"] == 1.0
+    # episodes 2 and 3 of the run: the buffer's rewards sum to the rewards metrics.csv logged
+    assert nskip["episode_reward"] == pytest.approx((metrics[2]["episode_reward"] + metrics[3]["episode_reward"]) / 2,
+                                                    rel=1e-5)
+    records = bench.run_records(tmp_path / "exp2", 1, 2)
+    assert sorted((r["label"], r["steps"]) for r in records) == sorted(
+        [(label, int(metrics[1]["steps"])) for label in ("NSKIP1", "Baseline")] * 2)
+    single = bench.run_records(tmp_path / "exp2" / "NSKIP1", 3)
+    assert [(r["label"], r["reward"]) for r in single] == [("NSKIP1", pytest.approx(metrics[3]["episode_reward"]))]
