@@ -1,7 +1,7 @@
 """Reward per step against the age of the plan acted on: where a kept plan stops paying, and who acts on old plans.
 
     python benchmarks/plan_age.py --episodes runs/hc_exp1/episodes.jsonl --out docs/results/halfcheetah/plan_age
-    python benchmarks/plan_age.py --runs runs/hc_exp2 --from-episode 7 --to-episode 13 --out runs/hc_exp2/plan_age
+    python benchmarks/plan_age.py --runs runs/hc_exp2 --from-episode 10 --to-episode 18 --out runs/hc_exp2/plan_age
 
 Reads the scored episodes of an Experiment I log (``torchrl-aui exp1`` or
 ``compare``: each record's ``replanned`` marks and per-step ``rewards``),
