@@ -44,8 +44,9 @@ task's rows of ``--csv``:
 Writes ``table.md``, ``budget_online.png`` (rate and reward by episode) and
 ``provenance.json`` (this machine's CPU and package versions) to ``--out``;
 with ``--keep-runs``, a copy of every reported (finished) run's ``metrics.csv``,
-``decisions.jsonl`` and ``config.json`` under ``--out/runs``, from which the
-command reruns (``--runs <out>/runs``).
+``decisions.jsonl`` and ``config.json`` under ``--out/runs``, the first two cut
+at the reported planner episodes, from which the command reruns (``--runs
+<out>/runs``).
 """
 from __future__ import annotations
 
@@ -210,6 +211,29 @@ def plot(methods: dict, labels: list[str], episodes: int, path: Path, title: str
     plt.close(fig)
 
 
+def keep_run(run: Path, target: Path, episodes: int) -> None:
+    """Copies ``run``'s metrics, decisions (iterations 0..``episodes``) and ``config.json`` to ``target``.
+
+    A run that went on past the reported episodes (one still training) is
+    kept as it was when it had ``episodes`` planner episodes; ``config.json``
+    is copied as it is.
+    """
+    target.mkdir(parents=True, exist_ok=True)
+    with open(run / "metrics.csv", newline="") as f:
+        reader = csv.DictReader(f)
+        kept = [row for row in reader if int(float(row["iteration"])) <= episodes]
+    with open(target / "metrics.csv", "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=reader.fieldnames)
+        writer.writeheader()
+        writer.writerows(kept)
+    if (run / "decisions.jsonl").exists():
+        lines = (run / "decisions.jsonl").read_text().splitlines(keepends=True)
+        (target / "decisions.jsonl").write_text(
+            "".join(line for line in lines if line.strip() and json.loads(line)["iteration"] <= episodes))
+    if (run / "config.json").exists():
+        shutil.copyfile(run / "config.json", target / "config.json")
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--runs", nargs="+", required=True, help="folders of Experiment II runs")
@@ -247,10 +271,7 @@ def main(argv=None) -> list[dict]:
                 target = out / "runs" / label / run.name
                 if target.resolve() == run.resolve() or len(record["rows"]) <= episodes:
                     continue
-                target.mkdir(parents=True, exist_ok=True)
-                for name in ("metrics.csv", "decisions.jsonl", "config.json"):
-                    if (run / name).exists():
-                        shutil.copyfile(run / name, target / name)
+                keep_run(run, target, episodes)
     plot(methods, labels, episodes, out / "budget_online.png", f"{args.task}: {episodes} planner episodes")
     if args.csv:
         path = Path(args.csv)

@@ -273,6 +273,16 @@ def test_budget_online_compares_budgets_with_nskip_and_pets(tmp_path, capsys):
     printed = capsys.readouterr().out
     assert "| SPREAD@0.34,min_scores=3 | 0.34 | 2 |" in printed
     assert f"| NSKIP2 | 0.333333 | {nskip['headroom']:+.2f} [" in printed
+    # reported at fewer episodes than the runs have: the kept copies stop there and report the same
+    short = bench.main(["--runs", str(tmp_path / "runs"), "--task", "test_point1d", "--out", str(tmp_path / "out3"),
+                        "--burn-in", "1", "--split", "10", "--keep-runs", "--episodes", "3"])
+    kept = tmp_path / "out3" / "runs" / "NSKIP2" / "seed1"
+    assert [r["iteration"] for r in csv.DictReader(open(kept / "metrics.csv"))] == ["0", "1", "2", "3"]
+    decisions = (kept / "decisions.jsonl").read_text().splitlines()
+    assert [json.loads(line)["iteration"] for line in decisions] == [0, 1, 2, 3]
+    again = bench.main(["--runs", str(tmp_path / "out3" / "runs"), "--task", "test_point1d",
+                        "--out", str(tmp_path / "out4"), "--burn-in", "1", "--split", "10"])
+    assert again == short
     methods = bench.read_methods([tmp_path / "runs"])
     del methods["Baseline"][1]  # a seed PETS did not run: still paired with N-Skip, left out of the PETS ratios
     label = "SPREAD@0.34,min_scores=3"
