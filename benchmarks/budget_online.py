@@ -219,17 +219,10 @@ def keep_run(run: Path, target: Path, episodes: int) -> None:
     is copied as it is.
     """
     target.mkdir(parents=True, exist_ok=True)
-    with open(run / "metrics.csv", newline="") as f:
-        reader = csv.DictReader(f)
-        kept = [row for row in reader if int(float(row["iteration"])) <= episodes]
-    with open(target / "metrics.csv", "w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=reader.fieldnames)
-        writer.writeheader()
-        writer.writerows(kept)
-    if (run / "decisions.jsonl").exists():
-        lines = (run / "decisions.jsonl").read_text().splitlines(keepends=True)
-        (target / "decisions.jsonl").write_text(
-            "".join(line for line in lines if line.strip() and json.loads(line)["iteration"] <= episodes))
+    # the trainer writes both files whole, one line per iteration from 0 in order (metrics.csv under a header)
+    for name, lines in (("metrics.csv", episodes + 2), ("decisions.jsonl", episodes + 1)):
+        if (run / name).exists():
+            (target / name).write_bytes(b"".join((run / name).read_bytes().splitlines(keepends=True)[:lines]))
     if (run / "config.json").exists():
         shutil.copyfile(run / "config.json", target / "config.json")
 

@@ -23,8 +23,7 @@ from pathlib import Path
 
 from torchrl_aui.experiments import read_metrics
 from torchrl_aui.tasks.halfcheetah import upside_down
-from torchrl_aui.training import load_checkpoint
-from torchrl_aui.training.checkpoint import td_from_plain
+from torchrl_aui.training.checkpoint import buffer_episodes
 from torchrl_aui.viz.style import new_figure, save_figure
 from torchrl_aui.viz.tables import markdown_table
 
@@ -52,20 +51,14 @@ def add_posture(rows: list[dict], checkpoint: Path) -> None:
     ``pitch_max`` is the largest ``|rooty|`` of the episode: past pi the cheetah has turned over, past 2 pi it
     has rolled on through a whole turn.
 
-    The checkpoint's buffer holds the real steps of every episode in order, ``row["steps"]`` of each; rows past
-    the buffer (a checkpoint older than the metrics) are left without them.
+    Rows past the checkpoint's buffer (a checkpoint older than the metrics) are left without them.
     """
-    obs = td_from_plain(load_checkpoint(checkpoint)["buffer"])["observation"]
-    start = 0
-    for row in rows:
-        end = start + int(row["steps"])
-        if end > obs.shape[0]:
-            break
-        back = upside_down(obs[start:end])
+    for row, steps in buffer_episodes(checkpoint, rows):
+        obs = steps["observation"]
+        back = upside_down(obs)
         row["upside_down"] = float(back.float().mean())
         row["flip_step"] = int(back.nonzero()[0, 0]) if bool(back.any()) else -1
-        row["pitch_max"] = float(obs[start:end, 2].abs().max())
-        start = end
+        row["pitch_max"] = float(obs[:, 2].abs().max())
 
 
 def write(curves: dict[int, list[dict]], out: Path) -> str:

@@ -36,8 +36,7 @@ import matplotlib
 from torchrl_aui.experiments import read_metrics
 from torchrl_aui.experiments.exp1 import plan_ages
 from torchrl_aui.io import read_jsonl
-from torchrl_aui.training import load_checkpoint
-from torchrl_aui.training.checkpoint import td_from_plain
+from torchrl_aui.training.checkpoint import buffer_episodes
 from torchrl_aui.viz.style import new_figure, save_figure
 from torchrl_aui.viz.tables import markdown_table
 
@@ -60,30 +59,26 @@ def run_records(runs: Path, first: int = 1, last: int | None = None) -> list[dic
 
     A run is a folder with ``metrics.csv``, ``decisions.jsonl`` and
     ``checkpoint.pt``: ``runs/<label>/seed<k>`` (label: the method's folder)
-    or ``runs/seed<k>`` (label: the folder ``runs``). The checkpoint's buffer
-    holds the real steps of every episode in order, ``steps`` of each
-    metrics row; episodes past the checkpoint or past ``last`` are left out.
+    or ``runs/seed<k>`` (label: the folder ``runs``). Episodes past the
+    checkpoint's buffer or past ``last`` are left out.
     """
     records = []
     for metrics in sorted(runs.glob("seed*/metrics.csv")) + sorted(runs.glob("*/seed*/metrics.csv")):
         run = metrics.parent
         label = (runs if run.parent == runs else run.parent).name
         marks = {d["iteration"]: d["replanned"] for d in read_jsonl(run / "decisions.jsonl", what="decisions log")}
-        rewards = td_from_plain(load_checkpoint(run / "checkpoint.pt")["buffer"])["next", "reward"].reshape(-1)
-        start = 0
-        for row in read_metrics(metrics):
+        for row, transitions in buffer_episodes(run / "checkpoint.pt", read_metrics(metrics)):
             iteration, steps = int(row["iteration"]), int(row["steps"])
-            end = start + steps
-            if end > rewards.numel() or (last is not None and iteration > last):
+            if last is not None and iteration > last:
                 break
-            if iteration >= max(first, 1):
-                if len(marks.get(iteration, "")) != steps:
-                    raise SystemExit(f"{run}: decisions.jsonl has no {steps} marks for iteration {iteration}")
-                step_rewards = rewards[start:end].tolist()
-                records.append({"label": label, "seed": int(run.name.removeprefix("seed")), "reward": sum(step_rewards),
-                                "steps": steps, "replans": marks[iteration].count("1"),
-                                "replanned": marks[iteration], "rewards": step_rewards})
-            start = end
+            if iteration < max(first, 1):
+                continue
+            if len(marks.get(iteration, "")) != steps:
+                raise SystemExit(f"{run}: decisions.jsonl has no {steps} marks for iteration {iteration}")
+            step_rewards = transitions["next", "reward"].reshape(-1).tolist()
+            records.append({"label": label, "seed": int(run.name.removeprefix("seed")), "reward": sum(step_rewards),
+                            "steps": steps, "replans": marks[iteration].count("1"),
+                            "replanned": marks[iteration], "rewards": step_rewards})
     return records
 
 
