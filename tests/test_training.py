@@ -41,6 +41,16 @@ def test_resume_repeats_uninterrupted_run(tmp_path):
     assert resumed.rewards == full.rewards
 
 
+def test_resume_keeps_the_last_rows_clock(tmp_path):
+    run(tmp_path, "clock", seed=2, episodes=1)
+    before = (tmp_path / "clock" / "metrics.csv").read_text().splitlines()
+    resumed = run(tmp_path, "clock", seed=2, episodes=2, resume=True)
+    after = (tmp_path / "clock" / "metrics.csv").read_text().splitlines()
+    assert after[: len(before)] == before
+    first, second = resumed.rows[1], resumed.rows[2]
+    assert second["wall_time"] - second["iteration_time"] >= first["wall_time"]
+
+
 def test_bad_checkpoints(tmp_path):
     with pytest.raises(CheckpointError, match="no checkpoint"):
         load_checkpoint(tmp_path / "missing.pt")

@@ -321,7 +321,14 @@ class EpisodeMetrics(RunHook):
         super().register(trainer, name)
 
     def start(self) -> None:
-        """Starts the episode clock and the wall clock (continuing the last row's ``wall_time``)."""
+        """Starts the episode clock and the wall clock (continuing the last row's ``wall_time``).
+
+        On a resume, the last row's clock columns are taken from
+        ``metrics.csv`` when it has that iteration: the checkpoint's copy of
+        the row was taken before the checkpoint itself was written.
+        """
+        if self.ctx.rows and self.out_dir is not None:
+            _finished_clock(self.out_dir / "metrics.csv", self.ctx.rows[-1])
         now = time.perf_counter()
         self._t0 = now - (self.ctx.rows[-1]["wall_time"] if self.ctx.rows else 0.0)
         self._mark = now
@@ -563,6 +570,21 @@ class Checkpointing(RunHook):
         save_checkpoint(self.path, payload)
         if self.ctx.iteration in self.keep:
             save_checkpoint(self.path.with_name(f"checkpoint_ep{self.ctx.iteration}.pt"), payload)
+
+
+_CLOCK = ("log_time", "iteration_time", "wall_time")
+
+
+def _finished_clock(path: Path, row: dict) -> None:
+    """Sets ``row``'s :data:`_CLOCK` columns from the last line of ``path`` if that line is ``row``'s iteration."""
+    if not path.exists():
+        return
+    with open(path, newline="") as f:
+        last = None
+        for last in csv.DictReader(f):
+            pass
+    if last is not None and last.get("iteration") == str(row["iteration"]):
+        row.update({k: float(last[k]) for k in _CLOCK if last.get(k)})
 
 
 def _write_csv(path: Path, rows: list[dict]) -> None:
