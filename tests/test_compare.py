@@ -62,7 +62,7 @@ def test_compare_calibrates_pairs_and_resumes(checkpoint, tmp_path, capsys):
             "--csv", str(tmp_path / "copy.csv"), "--phase-split", "10"]
     cli.main(args)
     assert "| baseline |" in capsys.readouterr().out
-    assert (tmp_path / "copy.csv").read_text() == (out / "table.csv").read_text()
+    assert (tmp_path / "copy.csv").read_bytes() == (out / "table.csv").read_bytes()
     calibration = _lines(out / "calibration.jsonl")
     gap = next(c for c in calibration if c["family"] == "gap:lookahead=8")
     assert gap["initial"] == 0.25 and gap["history"][0][0] == 0.25

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import shutil
 import sys
 from pathlib import Path
 from typing import Sequence
@@ -243,7 +244,7 @@ def _compare(args) -> None:
                            tolerance=args.tolerance, initial=args.initial, initial_from=args.initial_from,
                            phase_split=args.phase_split, burn_in=args.burn_in, runner=SweepRunner.from_args(args))
     if args.csv:
-        Path(args.csv).write_text((result.out / "table.csv").read_text())
+        shutil.copyfile(result.out / "table.csv", args.csv)
     print(result.markdown(), end="")
 
 
