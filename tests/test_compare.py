@@ -233,6 +233,19 @@ def test_the_figure_draws_the_papers_rows_of_each_family_we_ran():
     assert [t.get_text() for t in ax.texts] == ["BICHO10β8 (paper)"]
 
 
+@pytest.mark.parametrize("paper_reward, twin", [(400.0, False), (4000.0, True)])
+def test_the_papers_rewards_get_their_own_axis_when_far_larger_than_ours(paper_reward, twin):
+    ax = _axes()
+    rows = {"fut:lookahead=1": [{"replan_rate": 0.5, "reward_mean": 600.0, "reward_std": 10.0}]}
+    pax = versus_nskip._draw_rewards(ax, rows, {"fut:lookahead=1": "C0"}, [(1.0, 800.0, 5.0), (0.5, 650.0, 5.0)],
+                                     [(1.0, 5 * paper_reward), (0.5, paper_reward)], {})
+    assert (pax is not ax) == twin
+    assert [ln.get_label() for ln in pax.lines][-1] == "N-Skip (paper)"
+    assert "N-Skip (ours)" in [ln.get_label() for ln in ax.lines]
+    if twin:  # 20000 against our 800: each on its own scale
+        assert pax.get_ylim()[1] > 10000 > ax.get_ylim()[1]
+
+
 def _axes():
     from matplotlib.figure import Figure
 

@@ -9,10 +9,13 @@ from typing import Mapping, Sequence
 
 from .style import new_figure, save_figure
 
-__all__ = ["plot_versus_nskip", "DIFF_LINEAR"]
+__all__ = ["plot_versus_nskip", "DIFF_LINEAR", "PAPER_SCALE"]
 
 DIFF_LINEAR = 5.0
 """The differences panel is linear within this many reward units of 0 and logarithmic beyond."""
+
+PAPER_SCALE = 3.0
+"""The paper's rewards get an axis of their own when their largest magnitude is this many times ours or more."""
 
 _RATE_TICKS = (5, 10, 15, 20, 30, 40, 50, 100)
 _DIFF_TICKS = (-300, -100, -30, -10, -5, -2, 0, 2, 5, 10, 30, 100)
@@ -44,7 +47,21 @@ def _style(fam: str, n: int) -> dict:
             "ls": ("--" if budget else "-") if n > 1 else "none"}
 
 
-def _draw_rewards(ax, families, colors, nskip, paper_nskip, paper_rows, notes=()) -> None:
+def _paper_axis(ax, ours: Sequence[float], paper: Sequence[float]):
+    """``ax``, or a twin on the right when the paper's rewards are :data:`PAPER_SCALE` times ours or more."""
+    big = max((abs(v) for v in paper), default=0.0)
+    if not ours or big < PAPER_SCALE * max(abs(v) for v in ours):
+        return ax
+    twin = ax.twinx()
+    twin.set_ylabel("the paper's episode reward (dotted, this axis)", color="gray")
+    twin.tick_params(axis="y", colors="gray")
+    return twin
+
+
+def _draw_rewards(ax, families, colors, nskip, paper_nskip, paper_rows, notes=()):
+    """Our N-Skip curve and gate rows, then the paper's; returns the axes holding the paper's (``ax`` or its twin)."""
+    ours = [y for _, y, _ in nskip] + [r["reward_mean"] for rs in families.values() for r in rs]
+    pax = _paper_axis(ax, ours, [p[1] for p in paper_nskip] + [p[1] for pts in paper_rows.values() for p in pts])
     if nskip:
         x, y, s = zip(*sorted(nskip))
         ax.plot([v * 100 for v in x], y, "k--s", ms=4, label="N-Skip (ours)")
@@ -55,16 +72,17 @@ def _draw_rewards(ax, families, colors, nskip, paper_nskip, paper_rows, notes=()
                     yerr=[r["reward_std"] for r in rs], color=colors[fam], label=fam, **_style(fam, len(rs)))
     if paper_nskip:
         pts = sorted(paper_nskip)
-        ax.plot([p[0] * 100 for p in pts], [p[1] for p in pts], ":", color="gray", marker="s", ms=3,
-                label="N-Skip (paper)")
+        pax.plot([p[0] * 100 for p in pts], [p[1] for p in pts], ":", color="gray", marker="s", ms=3,
+                 label="N-Skip (paper)")
     for (name, fam), pts in paper_rows.items():
         pts = sorted(pts)
-        ax.plot([p[0] * 100 for p in pts], [p[1] for p in pts], ":P", ms=6, lw=1, color=colors[fam], mfc="none",
-                label=f"{name} (paper)")
+        pax.plot([p[0] * 100 for p in pts], [p[1] for p in pts], ":P", ms=6, lw=1, color=colors[fam], mfc="none",
+                 label=f"{name} (paper)")
     for text, rate, reward in notes:
-        ax.annotate(text, (rate * 100, reward), fontsize=7, xytext=(4, -10), textcoords="offset points")
+        pax.annotate(text, (rate * 100, reward), fontsize=7, xytext=(4, -10), textcoords="offset points")
     _rate_axis(ax)
-    ax.set_ylabel("episode reward (mean ± std over paired seeds)")
+    ax.set_ylabel("episode reward (mean ± std over paired seeds)" + (", left axis" if pax is not ax else ""))
+    return pax
 
 
 def _draw_differences(ax, families, colors) -> None:
@@ -104,7 +122,9 @@ def plot_versus_nskip(rows: Sequence[Mapping], path: str | os.PathLike, *,
             ``diff_ci_high``); a method is one curve, ``baseline`` is left out.
         path: the PNG to write.
         nskip: ``(rate, reward mean, reward std)`` of PETS and each N-Skip setting, our curve.
-        paper_nskip: ``(rate, reward)`` of the paper's N-Skip rows.
+        paper_nskip: ``(rate, reward)`` of the paper's N-Skip rows. The
+            paper's rows get a right-hand axis of their own when their
+            rewards are :data:`PAPER_SCALE` times ours or more (HalfCheetah).
         paper_rows: ``{(paper name, method): [(rate, reward), ...]}``: the paper's
             rows of a gate family, drawn in ``method``'s colour.
         notes: ``(text, rate, reward)`` written beside a point (a paper row worth naming).
@@ -123,9 +143,13 @@ def plot_versus_nskip(rows: Sequence[Mapping], path: str | os.PathLike, *,
     paper_rows = {key: pts for key, pts in (paper_rows or {}).items() if key[1] in colors}
     fig = new_figure((13, 5.2))
     axes = fig.subplots(1, 2, gridspec_kw={"width_ratios": [3, 2]})
-    _draw_rewards(axes[0], families, colors, nskip, paper_nskip, paper_rows, notes)
+    pax = _draw_rewards(axes[0], families, colors, nskip, paper_nskip, paper_rows, notes)
     _draw_differences(axes[1], families, colors)
     axes[0].set_title(title)
-    axes[0].legend(fontsize=6.5, loc="lower right")
+    handles, labels = axes[0].get_legend_handles_labels()
+    if pax is not axes[0]:
+        more = pax.get_legend_handles_labels()
+        handles, labels = handles + more[0], labels + more[1]
+    pax.legend(handles, labels, fontsize=6.5, loc="lower right")
     axes[1].set_title("paired difference from N-Skip (> 0: the gate is better)")
     return save_figure(fig, path)
