@@ -14,6 +14,12 @@ largest turn of its torso ``|rooty|``),
 ``learning.png`` (reward against episode and against wall time, with a
 quarter of the paper's PETS, and the share on its back against episode)
 and prints the table of every seed's best episode so far.
+
+With ``--keep`` a ``learning.csv`` written before (e.g. the committed one)
+gives the seeds whose runs are not under ``--runs`` any more: their rows are
+read back and written again beside the new seeds, so a recipe's seeds
+trained on different machines or in different checkouts share one file and
+one figure.
 """
 from __future__ import annotations
 
@@ -32,6 +38,7 @@ PAPER_PETS = 12764.0
 
 COLUMNS = ("seed", "iteration", "episode_reward", "replan_rate", "plan_flops", "plan_time", "train_time",
            "episode_time", "wall_time", "upside_down", "flip_step", "pitch_max")
+INT_COLUMNS = ("seed", "iteration", "flip_step")
 
 
 def read_runs(runs: Path) -> dict[int, list[dict]]:
@@ -42,6 +49,16 @@ def read_runs(runs: Path) -> dict[int, list[dict]]:
         if (path.parent / "checkpoint.pt").exists():
             add_posture(rows, path.parent / "checkpoint.pt")
         curves[int(path.parent.name.removeprefix("seed"))] = rows
+    return curves
+
+
+def read_learning(path: Path) -> dict[int, list[dict]]:
+    """``{seed: rows}`` of a ``learning.csv`` this script wrote: numbers as numbers, empty cells left out."""
+    curves: dict[int, list[dict]] = {}
+    with open(path, newline="") as f:
+        for cells in csv.DictReader(f):
+            row = {k: int(v) if k in INT_COLUMNS else float(v) for k, v in cells.items() if v not in ("", None)}
+            curves.setdefault(row.pop("seed"), []).append(row)
     return curves
 
 
@@ -113,6 +130,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--runs", default="runs/halfcheetah", help="the --out folder of the training runs")
     p.add_argument("--out", default="runs/halfcheetah/report")
+    p.add_argument("--keep", default=None, metavar="LEARNING_CSV",
+                   help="a learning.csv written before: its seeds that have no run under --runs are kept")
     return p
 
 
@@ -121,6 +140,9 @@ def main(argv=None) -> str:
     curves = read_runs(Path(args.runs))
     if not curves:
         raise SystemExit(f"no seed<k>/metrics.csv under {args.runs}; train first (see this script's docstring)")
+    if args.keep is not None:
+        kept = read_learning(Path(args.keep))
+        curves = dict(sorted({**{s: rows for s, rows in kept.items() if s not in curves}, **curves}.items()))
     table = write(curves, Path(args.out))
     print(table, end="")
     return table

@@ -350,6 +350,39 @@ def test_halfcheetah_report_reads_each_seeds_metrics_as_far_as_it_got(tmp_path, 
         bench.main(["--runs", str(tmp_path / "none")])
 
 
+def test_halfcheetah_report_keeps_the_seeds_of_an_earlier_learning_csv_whose_runs_are_gone(tmp_path):
+    import csv
+
+    bench = _load_benchmark("halfcheetah")
+
+    def run(folder, seed, rewards):
+        (folder / f"seed{seed}").mkdir(parents=True)
+        with open(folder / f"seed{seed}" / "metrics.csv", "w", newline="") as f:
+            writer = csv.DictWriter(f, fieldnames=["iteration", "episode_reward", "replan_rate", "plan_flops",
+                                                   "plan_time", "train_time", "episode_time", "wall_time", "steps",
+                                                   "replans", "gate_time", "iteration_time"])
+            writer.writeheader()
+            for i, reward in enumerate(rewards):
+                writer.writerow({"iteration": i, "episode_reward": reward, "replan_rate": 0.5 if i else 0.0,
+                                 "plan_flops": 3.7e12 * i, "plan_time": 98.4 * i, "train_time": 2.9,
+                                 "episode_time": 103.5, "wall_time": 108.6 * (i + 1), "steps": 1000,
+                                 "replans": 500 if i else 0, "gate_time": 0.0, "iteration_time": 106.4})
+
+    run(tmp_path / "before", 0, [-269.0289306640625, -94.66943359375])
+    run(tmp_path / "before", 2, [-1.0])
+    bench.main(["--runs", str(tmp_path / "before"), "--out", str(tmp_path / "old")])
+    run(tmp_path / "now", 1, [-486.5, -25.5, 40.0])
+    run(tmp_path / "now", 2, [-2.0, 3.0])
+    table = bench.main(["--runs", str(tmp_path / "now"), "--out", str(tmp_path / "new"),
+                        "--keep", str(tmp_path / "old" / "learning.csv")])
+    old = (tmp_path / "old" / "learning.csv").read_text().splitlines()
+    new = (tmp_path / "new" / "learning.csv").read_text().splitlines()
+    assert new[:3] == old[:3]  # the header and seed 0's rows, to the digit
+    assert [line.split(",")[:2] for line in new[3:]] == [["1", "0"], ["1", "1"], ["1", "2"], ["2", "0"], ["2", "1"]]
+    assert [line.split("|")[1].strip() for line in table.splitlines()[2:]] == ["0", "1", "2"]
+    assert "| 2 | 1 | 3.0 |" in table  # a seed under --runs replaces the kept one
+
+
 def test_halfcheetah_report_counts_the_steps_on_its_back_from_the_checkpoints_buffer(tmp_path):
     import csv
     import math
