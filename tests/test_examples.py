@@ -448,6 +448,29 @@ def test_halfcheetah_true_model_steps_exactly_like_the_env_and_plans_with_it(tmp
     assert [r["model"] == "true dynamics" for r in csv.DictReader(open(out))] == [True, False]
 
 
+def test_model_fit_scores_the_runs_model_and_refits_on_the_episode_it_never_trained_on(tmp_path, capsys):
+    import csv
+
+    from torchrl_aui.training import train
+
+    bench = _load_benchmark("model_fit")
+    run = tmp_path / "run"
+    train("test_point1d", "cpu", out_dir=run, episodes=2, seed=0, progress=False, logger=None, keep_checkpoints=[1])
+    args = ["--checkpoint", str(run / "checkpoint_ep1.pt"), "--data", str(run / "checkpoint.pt"),
+            "--extra-epochs", "3", "--fresh", "2x8:2", "--out", str(tmp_path / "fit.csv")]
+    rows = bench.main(args)
+    assert [(r["model"], r["epochs"], r["train_episodes"], r["test_episode"]) for r in rows] == [
+        ("run", 0, 2, 2), ("run+3", 3, 2, 2), ("2x8:2", 2, 2, 2)]
+    assert rows[0]["fit_s"] == 0.0 and rows[1]["fit_s"] > 0 and rows[2]["hidden"] == 8
+    assert rows[1]["test_mse"] != rows[0]["test_mse"] and rows[2]["flops_per_row"] < rows[0]["flops_per_row"]
+    assert all(r["ole_horizon_p90"] >= r["ole_horizon_median"] >= 0 for r in rows)
+    assert [r["model"] for r in csv.DictReader(open(tmp_path / "fit.csv"))] == ["run", "run+3", "2x8:2"]
+    with pytest.raises(SystemExit, match="episode 3 .* is not there yet"):
+        bench.main(["--checkpoint", str(run / "checkpoint.pt"), *args[2:]])
+    with pytest.raises(SystemExit, match="no weight decays known for 7 layers"):
+        bench.main([*args[:-4], "--fresh", "7x8:1"])
+
+
 def test_refresh_timing_interleaves_the_settings_in_one_process(checkpoint, tmp_path, monkeypatch):
     bench = _load_benchmark("refresh_timing")
     monkeypatch.setattr(bench.rf, "ICEM", {"planner": "icem", "population": 8, "elites": 2, "iterations": 2,
