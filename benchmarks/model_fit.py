@@ -41,6 +41,7 @@ import time
 from pathlib import Path
 
 import torch
+from tensordict import TensorDict
 
 from torchrl_aui.experiments.diagnostics import open_loop_error
 from torchrl_aui.factory import make_model
@@ -71,14 +72,19 @@ def sized(preset, layers: int, hidden: int):
     return preset.replace(num_layers=layers, hidden=hidden, weight_decays=decays[layers])
 
 
-def split_episodes(checkpoint: Path, data: Path) -> tuple[int, dict, dict]:
+def split_episodes(checkpoint: Path, data: Path) -> tuple[int, TensorDict, TensorDict]:
     """``(m, train, test)``: the checkpoint's iteration ``m``, episodes ``0..m`` flat, and episode ``m + 1``.
 
     Raises:
-        SystemExit: ``data``'s buffer ends before episode ``m + 1``.
+        SystemExit: ``data`` is not a later checkpoint of the same run (its first ``m + 1`` episode
+            rewards differ), or its buffer ends before episode ``m + 1``.
     """
-    m = int(load_checkpoint(checkpoint)["iteration"])
-    episodes = [steps for _, steps in buffer_episodes(data, load_checkpoint(data)["rows"])]
+    model_rows = load_checkpoint(checkpoint)["rows"]
+    m = len(model_rows) - 1
+    data_rows = load_checkpoint(data)["rows"]
+    if [r["episode_reward"] for r in data_rows[:m + 1]] != [r["episode_reward"] for r in model_rows]:
+        raise SystemExit(f"{data} is not a checkpoint of the run of {checkpoint}: their episode rewards differ")
+    episodes = [steps for _, steps in buffer_episodes(data, data_rows)]
     if len(episodes) < m + 2:
         raise SystemExit(f"{data} holds {len(episodes)} episodes; episode {m + 1} (the test one) is not there yet")
     train = torch.cat([episodes[i] for i in range(m + 1)])

@@ -469,6 +469,9 @@ def test_model_fit_scores_the_runs_model_and_refits_on_the_episode_it_never_trai
         bench.main(["--checkpoint", str(run / "checkpoint.pt"), *args[2:]])
     with pytest.raises(SystemExit, match="no weight decays known for 7 layers"):
         bench.main([*args[:-4], "--fresh", "7x8:1"])
+    train("test_point1d", "cpu", out_dir=tmp_path / "other", episodes=2, seed=1, progress=False, logger=None)
+    with pytest.raises(SystemExit, match="not a checkpoint of the run"):
+        bench.main([*args[:2], "--data", str(tmp_path / "other" / "checkpoint.pt"), *args[4:]])
 
 
 def test_refresh_timing_interleaves_the_settings_in_one_process(checkpoint, tmp_path, monkeypatch):
