@@ -21,9 +21,7 @@ such step and the episode's wall time.
 from __future__ import annotations
 
 import argparse
-import csv
 import time
-from pathlib import Path
 
 import mujoco
 import numpy as np
@@ -33,6 +31,7 @@ from mujoco import rollout
 from torchrl_aui.experiments.diagnostics import pets_episode
 from torchrl_aui.experiments.options import parse_overrides
 from torchrl_aui.factory import make_model
+from torchrl_aui.io import append_csv
 from torchrl_aui.tasks import get_task
 from torchrl_aui.tasks.halfcheetah import PetsHalfCheetahEnv, upside_down
 from torchrl_aui.training import load_pretrained
@@ -112,14 +111,7 @@ def main(argv=None) -> list[dict]:
         print(", ".join(f"{k} {v:.4g}" if isinstance(v, float) else f"{k} {v}" for k, v in rows[-1].items()),
               flush=True)
     if args.out:
-        path = Path(args.out)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        new = not path.exists()
-        with open(path, "a", newline="") as f:
-            writer = csv.DictWriter(f, fieldnames=FIELDS)
-            if new:
-                writer.writeheader()
-            writer.writerows(rows)
+        append_csv(args.out, rows, FIELDS)
     return rows
 
 

@@ -35,7 +35,6 @@ from __future__ import annotations
 
 import argparse
 import copy
-import csv
 import re
 import time
 from pathlib import Path
@@ -45,6 +44,7 @@ from tensordict import TensorDict
 
 from torchrl_aui.experiments.diagnostics import open_loop_error
 from torchrl_aui.factory import make_model
+from torchrl_aui.io import append_csv
 from torchrl_aui.models.train import evaluate, fit_ensemble
 from torchrl_aui.tasks.task import DECAYS_3X200, PETS_DECAYS_4X200
 from torchrl_aui.training import load_pretrained
@@ -147,14 +147,7 @@ def main(argv=None) -> list[dict]:
         rows.append(row)
         print(", ".join(f"{k} {v:.4g}" if isinstance(v, float) else f"{k} {v}" for k, v in row.items()
                         if k != "checkpoint"), flush=True)
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    new = not out.exists()
-    with open(out, "a", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=list(COLUMNS))
-        if new:
-            writer.writeheader()
-        writer.writerows(rows)
+    append_csv(args.out, rows, COLUMNS)
     return rows
 
 

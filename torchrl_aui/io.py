@@ -13,6 +13,8 @@
   log: every record is appended as one whole line and flushed to disk, and
   the reader drops (and cuts off) a half-written last line left by a crash
   mid-write, so that resuming the sweep works.
+* :func:`append_csv` adds rows to a results table that several runs of a
+  benchmark fill, and refuses one whose header has other columns.
 * :class:`FolderLock` keeps a second process out of a folder that one is
   writing (an advisory ``fcntl`` lock on ``<folder>/.torchrl_aui.lock``).
 * :func:`provenance` says where a result was made (Python, the CPU and the
@@ -20,6 +22,7 @@
 """
 from __future__ import annotations
 
+import csv
 import json
 import os
 import re
@@ -31,7 +34,7 @@ from typing import Any, Callable, Iterable, Mapping
 import torch
 
 __all__ = ["LoadError", "FolderLockedError", "FolderLock", "load_file", "save_file", "read_json", "read_jsonl",
-           "append_jsonl", "provenance", "NUMBER"]
+           "append_jsonl", "append_csv", "provenance", "NUMBER"]
 
 NUMBER = (int, float)
 """A schema type of :func:`read_jsonl`: an integer or a float (not a bool)."""
@@ -251,6 +254,43 @@ def append_jsonl(path: str | os.PathLike, record: Any) -> None:
         f.write(line)
         f.flush()
         os.fsync(f.fileno())
+
+
+def append_csv(path: str | os.PathLike, rows: Iterable[Mapping[str, Any]], fields: Iterable[str]) -> Path:
+    """Appends ``rows`` to the CSV table ``path`` with columns ``fields``, the header first if the file is new.
+
+    Creates the parent folder. A key of a row outside ``fields`` is an error,
+    as is an existing file whose header is not ``fields``: appending would
+    shift its columns.
+
+    Examples:
+        >>> import tempfile
+        >>> path = Path(tempfile.mkdtemp()) / "t" / "table.csv"
+        >>> _ = append_csv(path, [{"a": 1, "b": 2}], ["a", "b"])
+        >>> _ = append_csv(path, [{"a": 3}], ["a", "b"])
+        >>> path.read_text().splitlines()
+        ['a,b', '1,2', '3,']
+        >>> append_csv(path, [{"a": 4}], ["a", "c"])
+        Traceback (most recent call last):
+        ...
+        ValueError: ... has the columns ['a', 'b'], not ['a', 'c']; write to another file
+    """
+    path, fields = Path(path), list(fields)
+    if path.exists() and path.stat().st_size:
+        with open(path, newline="") as f:
+            header = next(csv.reader(f), [])
+        if header != fields:
+            raise ValueError(f"{path} has the columns {header}, not {fields}; write to another file")
+        new = False
+    else:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        new = True
+    with open(path, "a", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=fields)
+        if new:
+            writer.writeheader()
+        writer.writerows(rows)
+    return path
 
 
 def provenance() -> dict[str, Any]:
