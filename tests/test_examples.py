@@ -324,22 +324,29 @@ def test_budget_online_compares_budgets_with_nskip_and_pets(tmp_path, capsys):
         rates.main(["--out", str(tmp_path / "x.png"), "--panel", "tiny", "NSKIP2"])
 
 
+def _halfcheetah_run(folder, seed, rewards):
+    """``folder/seed<seed>/metrics.csv`` of a run with these episode rewards, one hour per episode."""
+    import csv
+
+    (folder / f"seed{seed}").mkdir(parents=True)
+    with open(folder / f"seed{seed}" / "metrics.csv", "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=["iteration", "episode_reward", "replan_rate", "plan_flops",
+                                               "plan_time", "train_time", "episode_time", "wall_time", "steps",
+                                               "replans", "gate_time", "iteration_time"])
+        writer.writeheader()
+        for i, reward in enumerate(rewards):
+            writer.writerow({"iteration": i, "episode_reward": reward, "replan_rate": 0.5 if i else 0.0,
+                             "plan_flops": 1e9 * i, "plan_time": 10.0 * i, "train_time": 1.0,
+                             "episode_time": 11.0, "wall_time": 3600.0 * (i + 1), "steps": 1000,
+                             "replans": 500 if i else 0, "gate_time": 0.0, "iteration_time": 12.0})
+
+
 def test_halfcheetah_report_reads_each_seeds_metrics_as_far_as_it_got(tmp_path, capsys):
     import csv
 
     bench = _load_benchmark("halfcheetah")
     for seed, rewards in ((0, [-300.0, -80.0, 120.0]), (1, [-250.0])):
-        (tmp_path / f"seed{seed}").mkdir()
-        with open(tmp_path / f"seed{seed}" / "metrics.csv", "w", newline="") as f:
-            writer = csv.DictWriter(f, fieldnames=["iteration", "episode_reward", "replan_rate", "plan_flops",
-                                                   "plan_time", "train_time", "episode_time", "wall_time", "steps",
-                                                   "replans", "gate_time", "iteration_time"])
-            writer.writeheader()
-            for i, reward in enumerate(rewards):
-                writer.writerow({"iteration": i, "episode_reward": reward, "replan_rate": 0.5 if i else 0.0,
-                                 "plan_flops": 1e9 * i, "plan_time": 10.0 * i, "train_time": 1.0,
-                                 "episode_time": 11.0, "wall_time": 3600.0 * (i + 1), "steps": 1000,
-                                 "replans": 500 if i else 0, "gate_time": 0.0, "iteration_time": 12.0})
+        _halfcheetah_run(tmp_path, seed, rewards)
     table = bench.main(["--runs", str(tmp_path), "--out", str(tmp_path / "report")])
     assert "| 0 | 2 | 120.0 | 2 | 0.500 | 3.00 |" in table
     assert "| 1 | 0 |  |  |  | 1.00 |" in table
@@ -351,23 +358,8 @@ def test_halfcheetah_report_reads_each_seeds_metrics_as_far_as_it_got(tmp_path, 
 
 
 def test_halfcheetah_report_keeps_the_seeds_of_an_earlier_learning_csv_whose_runs_are_gone(tmp_path):
-    import csv
-
     bench = _load_benchmark("halfcheetah")
-
-    def run(folder, seed, rewards):
-        (folder / f"seed{seed}").mkdir(parents=True)
-        with open(folder / f"seed{seed}" / "metrics.csv", "w", newline="") as f:
-            writer = csv.DictWriter(f, fieldnames=["iteration", "episode_reward", "replan_rate", "plan_flops",
-                                                   "plan_time", "train_time", "episode_time", "wall_time", "steps",
-                                                   "replans", "gate_time", "iteration_time"])
-            writer.writeheader()
-            for i, reward in enumerate(rewards):
-                writer.writerow({"iteration": i, "episode_reward": reward, "replan_rate": 0.5 if i else 0.0,
-                                 "plan_flops": 3.7e12 * i, "plan_time": 98.4 * i, "train_time": 2.9,
-                                 "episode_time": 103.5, "wall_time": 108.6 * (i + 1), "steps": 1000,
-                                 "replans": 500 if i else 0, "gate_time": 0.0, "iteration_time": 106.4})
-
+    run = _halfcheetah_run
     run(tmp_path / "before", 0, [-269.0289306640625, -94.66943359375])
     run(tmp_path / "before", 2, [-1.0])
     bench.main(["--runs", str(tmp_path / "before"), "--out", str(tmp_path / "old")])
